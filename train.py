@@ -1146,8 +1146,7 @@ def print_bench(res: dict) -> None:
 
 
 def _config_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=description,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(prog=prog, description=description)
     for f in fields(Config):
         p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None,
                        help=f"{f.metadata['help']} (default {f.default!r}; --tiny: {TINY.get(f.name, f.default)!r})")
