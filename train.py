@@ -345,19 +345,32 @@ def train_world_model(cfg: Config, train_eps, val_eps, log: Log) -> ActionCondit
     return ActionConditionedWorldModel.load(path).freeze()
 
 
-def psnr_table(model: ActionConditionedWorldModel, episodes: list, size: int, batch: int = 64) -> dict:
-    """PSNR of the world model's predicted frames on held-out clips, against copying the last frame."""
+def psnr_table(model: ActionConditionedWorldModel, episodes: list, size: int, batch: int = 64,
+               changed: float = 8.0) -> dict:
+    """PSNR of the world model's predicted frames on held-out clips, against copying the last frame:
+    over all pixels, and over the pixels the clip changes (any channel by more than ``changed``
+    levels from the last observed frame), where the static background cannot hide the difference."""
     data = Chunks(episodes, size)
-    se_model, se_copy, n = 0.0, 0.0, 0
+    se = dict(model=0.0, copy=0.0, model_changed=0.0, copy_changed=0.0)
+    n = n_changed = 0
     with torch.no_grad():
         for s in range(0, len(data), batch):
             b = data.wm_batch(np.arange(s, min(s + batch, len(data))), model.config)
-            pred = model.predict(b["images"], b["poses_history"], b["poses_future"])
-            se_model += (pred - b["target"]).pow(2).sum().item()
-            se_copy += (b["images"][:, -1:] - b["target"]).pow(2).sum().item()
+            pred, copy = model.predict(b["images"], b["poses_history"], b["poses_future"]), b["images"][:, -1:]
+            moving = ((b["target"] - copy).abs() > changed).any(-3, keepdim=True).expand_as(b["target"])
+            for name, guess in (("model", pred), ("copy", copy)):
+                err = (guess - b["target"]).pow(2)
+                se[name] += err.sum().item()
+                se[f"{name}_changed"] += err[moving].sum().item()
             n += b["target"].numel()
-    to_psnr = lambda se: 10 * math.log10(255.0**2 / (se / n))  # noqa: E731
-    return {"psnr_model": to_psnr(se_model), "psnr_copy_last": to_psnr(se_copy), "clips": len(data)}
+            n_changed += int(moving.sum())
+    def to_psnr(e, count):
+        return None if count == 0 else math.inf if e == 0 else 10 * math.log10(255.0**2 * count / e)
+
+    return {"psnr_model": to_psnr(se["model"], n), "psnr_copy_last": to_psnr(se["copy"], n),
+            "psnr_model_changed": to_psnr(se["model_changed"], n_changed),
+            "psnr_copy_last_changed": to_psnr(se["copy_changed"], n_changed),
+            "changed_fraction": n_changed / n, "clips": len(data)}
 
 
 # ------------------------------------------------------------------------------------ the success classifier
@@ -736,7 +749,8 @@ def run(cfg: Config, resume: bool = False) -> dict:
     psnr = psnr_table(wm, play_val, cfg.latent_size)
     log("world_model_psnr", **psnr)
     print(f"   world model PSNR on held-out play clips {psnr['psnr_model']:.2f} dB vs copy-last-frame "
-          f"{psnr['psnr_copy_last']:.2f} dB", flush=True)
+          f"{psnr['psnr_copy_last']:.2f} dB; on the {psnr['changed_fraction']:.1%} of pixels that change "
+          f"{psnr['psnr_model_changed'] or 0:.2f} vs {psnr['psnr_copy_last_changed'] or 0:.2f} dB", flush=True)
     clf_path = os.path.join(cfg.out, "classifier.pt")
     if resume and os.path.exists(clf_path):
         classifier = load_classifier(clf_path)
@@ -973,6 +987,15 @@ def q4(run: str, groups: int = 8, group_size: int = 16, policy: str = "rl.pt") -
 COLORS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189)]
 
 
+def _ticks(lo: float, hi: float, count: int = 5) -> list:
+    """(value, label) of round ticks (1, 2 or 5 times a power of ten apart) inside [lo, hi]."""
+    raw = (hi - lo) / count
+    mag = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * mag for m in (1, 2, 5, 10) if m * mag >= raw)
+    first = math.ceil(lo / step - 1e-9)
+    return [(k * step, f"{k * step:.6g}") for k in range(first, math.floor(hi / step + 1e-9) + 1)]
+
+
 def figure(series: dict, title: str, xlabel: str, ylabel: str, kind: str = "line", size=(440, 300)):
     """A small chart as a Pillow image: ``series`` maps a label to (xs, ys); ``kind`` is "line",
     "scatter" or "hist" (then ys are ignored and xs are the values, 12 bins shared by all)."""
@@ -996,10 +1019,12 @@ def figure(series: dict, title: str, xlabel: str, ylabel: str, kind: str = "line
     px = lambda v: L + (v - x0) / (x1 - x0) * (W - L - R)  # noqa: E731
     py = lambda v: H - Bm - (v - y0) / (y1 - y0) * (H - T - Bm)  # noqa: E731
     d.rectangle([L, T, W - R, H - Bm], outline="black")
-    for i in range(5):
-        fx, fy = x0 + (x1 - x0) * i / 4, y0 + (y1 - y0) * i / 4
-        d.text((px(fx) - 14, H - Bm + 4), f"{fx:.3g}", fill="black")
-        d.text((4, py(fy) - 6), f"{fy:.3g}", fill="black")
+    for fx, label in _ticks(x0, x1):
+        d.line([px(fx), H - Bm, px(fx), H - Bm + 3], fill="black")
+        d.text((px(fx) - 10, H - Bm + 5), label, fill="black")
+    for fy, label in _ticks(y0, y1):
+        d.line([L - 3, py(fy), L, py(fy)], fill="black")
+        d.text((4, py(fy) - 6), label, fill="black")
     d.text((L, 6), title, fill="black")
     d.text(((W + L) / 2 - 3 * len(xlabel), H - 16), xlabel, fill="black")
     d.text((4, T - 14), ylabel, fill="black")

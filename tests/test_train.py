@@ -64,6 +64,21 @@ def test_split_is_four_to_one_by_episode():
     assert train_eps == [0, 1, 2, 3, 5, 6, 7, 8] and test_eps == [4, 9]
 
 
+def test_psnr_table_against_the_copy_baseline():
+    eps = [fake_episode(12, s) for s in range(2)]
+    for ep in eps:
+        ep["images"] = ep["images"] * 20  # every frame differs from the last by 20 levels: all pixels change
+    wm = ActionConditionedWorldModel(train.Config(latent_size=16).wm_config())  # zero-initialised: copies the frame
+    res = train.psnr_table(wm, eps, 16)
+    assert res["changed_fraction"] == 1.0
+    assert res["psnr_model"] == pytest.approx(res["psnr_copy_last"]) == pytest.approx(res["psnr_model_changed"])
+    for ep in eps:
+        ep["images"] = np.full_like(ep["images"], 7)
+    res = train.psnr_table(wm, eps, 16)
+    assert res["psnr_copy_last"] == float("inf") and res["psnr_model"] > 100  # float rounding of the [-1, 1] scale
+    assert res["changed_fraction"] == 0 and res["psnr_model_changed"] is None
+
+
 def micro_models(cfg):
     torch.manual_seed(0)
     wam = WorldActionModel(cfg.wam_config())
@@ -221,6 +236,12 @@ def test_bench_reports_every_row(micro_run):
     assert res["rollout_chunks_per_s"]["ratio"] > 0 and res["fpo_update_s"]["ratio"] > 0
     assert set(res["sampler_rms_error"]) == {"5", "10", "20"}
     assert res["sim_frames_per_s_per_view"]["ratio"] > 1 and 0 < res["sft"]["fraction_of_peak"] < 1
+
+
+def test_figure_ticks_are_round_and_inside_the_range():
+    assert train._ticks(1, 16) == [(5, "5"), (10, "10"), (15, "15")]
+    assert [label for _, label in train._ticks(6e-17, 0.94)] == ["0", "0.2", "0.4", "0.6", "0.8"]
+    assert [label for _, label in train._ticks(-10700, -5590)] == ["-10000", "-8000", "-6000"]
 
 
 def test_auroc_by_hand():
