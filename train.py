@@ -534,11 +534,11 @@ def evaluate(wam: WorldActionModel, task: str, episodes: int, first_seed: int, *
                             start_obs.tcp, start_obs.gripper)[None], env.control_hz)
                     _picture(hist[ep], start_obs, frames, actions[j], video_c[j], times, env.control_hz,
                              os.path.join(picture_dir, f"{tag}_ep{ep}_chunk{k}.png"))
-        results += [(done[i], steps[i], steps[i] / envs[i].control_hz) for i in range(len(seeds))]
+        results += [(done[i], steps[i], steps[i] / envs[i].control_hz, seeds[i]) for i in range(len(seeds))]
     ok = [r for r in results if r[0]]
     s = len(ok)
     out = {"success_rate": s / episodes, "successes": s, "episodes": episodes, "ci95": wilson(s, episodes),
-           "first_seed": first_seed}
+           "first_seed": first_seed, "successful_seeds": [r[3] for r in ok]}
     for name, col in (("time_s", 2), ("control_steps", 1)):
         vals = [r[col] for r in ok]
         out[f"mean_{name}"] = float(np.mean(vals)) if vals else None

@@ -168,6 +168,7 @@ def test_micro_pipeline_writes_its_files(tmp_path, capsys):
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert json.loads(last) == json.loads(json.dumps(res))
     assert {"success_rate", "successes", "episodes", "mean_time_s", "mean_control_steps"} <= set(res)
+    assert len(res["successful_seeds"]) == res["successes"] and set(res["successful_seeds"]) <= {train.EVAL_SEED}
 
 
 def test_help_lists_every_flag(capsys):
