@@ -127,7 +127,7 @@ class Config:
         return WMConfig(image_size=self.latent_size, width=self.wm_width, depth=self.wm_depth, cameras=self.views)
 
 
-# The smoke run: a handful of laptop demonstrations and minutes-sized models.
+# The smoke run: a handful of laptop demonstrations and models that train in seconds.
 TINY = dict(demos=10, play_episodes=20, wam_width=64, wam_depth=2, head_width=64, head_depth=1, sft_steps=500,
             sft_batch=16, sft_lr=1e-3, val_every=100, wm_width=64, wm_depth=2, wm_steps=500, wm_batch=16, wm_lr=1e-3,
             iterations=3, groups=2, group_size=4, chunks=3, epochs=1, minibatch=8, eval_episodes=10, pictures=1,
@@ -1255,7 +1255,7 @@ def main(argv=None):
         return q2(cfg, a.seeds, out)
     p = _config_parser("train.py", "The full pipeline (demonstrations, SFT, world model, RL, evaluation). "
                        "Subcommands (each has --help): eval, bench, q1, q2, q3, q4.")
-    p.add_argument("--tiny", action="store_true", help="the smoke run: tiny data and models, about two minutes on a CPU")
+    p.add_argument("--tiny", action="store_true", help="the smoke run: tiny data and models, under a minute on a 2-core CPU")
     p.add_argument("--resume", action="store_true", help="reuse finished stages in --out and continue RL from rl.pt")
     a = p.parse_args(argv)
     try:
