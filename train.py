@@ -364,6 +364,7 @@ def psnr_table(model: ActionConditionedWorldModel, episodes: list, size: int, ba
                 se[f"{name}_changed"] += err[moving].sum().item()
             n += b["target"].numel()
             n_changed += int(moving.sum())
+
     def to_psnr(e, count):
         return None if count == 0 else math.inf if e == 0 else 10 * math.log10(255.0**2 * count / e)
 
@@ -371,6 +372,10 @@ def psnr_table(model: ActionConditionedWorldModel, episodes: list, size: int, ba
             "psnr_model_changed": to_psnr(se["model_changed"], n_changed),
             "psnr_copy_last_changed": to_psnr(se["copy_changed"], n_changed),
             "changed_fraction": n_changed / n, "clips": len(data)}
+
+
+def _db(psnr: float | None) -> str:
+    return "-" if psnr is None else f"{psnr:.2f}"  # None: no pixel changed
 
 
 # ------------------------------------------------------------------------------------ the success classifier
@@ -750,7 +755,7 @@ def run(cfg: Config, resume: bool = False) -> dict:
     log("world_model_psnr", **psnr)
     print(f"   world model PSNR on held-out play clips {psnr['psnr_model']:.2f} dB vs copy-last-frame "
           f"{psnr['psnr_copy_last']:.2f} dB; on the {psnr['changed_fraction']:.1%} of pixels that change "
-          f"{psnr['psnr_model_changed'] or 0:.2f} vs {psnr['psnr_copy_last_changed'] or 0:.2f} dB", flush=True)
+          f"{_db(psnr['psnr_model_changed'])} vs {_db(psnr['psnr_copy_last_changed'])} dB", flush=True)
     clf_path = os.path.join(cfg.out, "classifier.pt")
     if resume and os.path.exists(clf_path):
         classifier = load_classifier(clf_path)
