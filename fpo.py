@@ -8,45 +8,23 @@ time-noise probes, measures the conditional flow-matching (CFM) error of the vel
 those probes, and uses exp(L_old - L_new) as a surrogate ratio in a PPO-style clipped objective.
 Here z is the WAM's flat joint latent [n, D_z] (conditioning video, future video, actions, padding);
 ``mask`` (M) marks the renoised coordinates (future video + valid actions) and ``action_mask``
-(P_a) the scored ones (valid actions). Convention (DESIGN.md): tau = 0 noise, tau = 1 data.
+(P_a) the scored ones (valid actions). Convention shared by every module: tau = 0 noise, tau = 1 data.
+
+Each public function checks its inputs once, then runs its equation (``action_cfm_loss`` reuses the
+unchecked cores of ``renoise`` and ``target_velocity``); the checks sit at the end of the module.
 """
 from __future__ import annotations
 
+import numbers
+
 import torch
-
-
-def _check_masks(dim: int, mask, action_mask=None):
-    for name, m in (("mask", mask), ("action_mask", action_mask)):
-        if m is None:
-            continue
-        if not isinstance(m, torch.Tensor) or m.dtype != torch.bool or m.shape != (dim,):
-            raise ValueError(f"{name} must be a bool tensor of shape [{dim}] (D_z), got "
-                             f"{getattr(m, 'dtype', type(m))} {tuple(getattr(m, 'shape', ()))}")
-    if action_mask is not None:
-        if not torch.any(action_mask):
-            raise ValueError("action_mask selects no coordinate")
-        if torch.any(action_mask & ~mask):
-            raise ValueError("action_mask must lie inside mask (scored coordinates are renoised ones)")
-
-
-def _check_probes(z, tau, eps):
-    if not isinstance(z, torch.Tensor) or z.ndim != 2:
-        raise ValueError(f"z must be a tensor [n, D_z], got {tuple(getattr(z, 'shape', ()))}")
-    n, dim = z.shape
-    if not isinstance(tau, torch.Tensor) or tau.ndim != 2 or tau.shape[0] != n:
-        raise ValueError(f"tau must be a tensor [n={n}, Q], got {tuple(getattr(tau, 'shape', ()))}")
-    if not isinstance(eps, torch.Tensor) or eps.shape != (n, tau.shape[1], dim):
-        raise ValueError(f"eps must be a tensor [n={n}, Q={tau.shape[1]}, D_z={dim}], got "
-                         f"{tuple(getattr(eps, 'shape', ()))}")
 
 
 def sample_probes(n: int, num_probes: int, dim: int, generator=None, dtype=torch.float32, device=None):
     """The fixed probes Omega = {(tau_q, eps_q)} of `eq:fpo_joint_renoise`, one set per stored chunk:
     tau ~ U(0, 1) ``[n, Q]`` and eps ~ N(0, I) ``[n, Q, dim]``, drawn once and shared by the
     behaviour and the current policy (Alg. 1 line 8)."""
-    for name, val in (("n", n), ("num_probes", num_probes), ("dim", dim)):
-        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {val!r}")
+    n, num_probes, dim = _check_counts(n=n, num_probes=num_probes, dim=dim)
     tau = torch.rand(n, num_probes, generator=generator, dtype=dtype, device=device)
     eps = torch.randn(n, num_probes, dim, generator=generator, dtype=dtype, device=device)
     return tau, eps
@@ -57,15 +35,22 @@ def renoise(z: torch.Tensor, tau: torch.Tensor, eps: torch.Tensor, mask: torch.T
     outside M (conditioning, padding) keep their value exactly."""
     _check_probes(z, tau, eps)
     _check_masks(z.shape[1], mask)
+    return _renoise(z, tau, eps, mask)
+
+
+def _renoise(z, tau, eps, mask):
     z = z[:, None, :]
     return torch.where(mask, z + (1.0 - tau[..., None]) * (eps - z), z)
 
 
 def target_velocity(z: torch.Tensor, eps: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """The CFM target of `eq:action_cfm_loss`: u^(q) = M (z - eps_q), ``[n, Q, D_z]``."""
-    if not isinstance(z, torch.Tensor) or z.ndim != 2 or eps.ndim != 3 or eps.shape[::2] != z.shape:
-        raise ValueError(f"z [n, D_z] and eps [n, Q, D_z] disagree: {tuple(z.shape)} vs {tuple(eps.shape)}")
+    _check_z_eps(z, eps)
     _check_masks(z.shape[1], mask)
+    return _target_velocity(z, eps, mask)
+
+
+def _target_velocity(z, eps, mask):
     return torch.where(mask, z[:, None, :] - eps, torch.zeros((), dtype=z.dtype, device=z.device))
 
 
@@ -82,11 +67,9 @@ def action_cfm_loss(velocity_fn, z, tau, eps, mask, action_mask, reduction: str 
     _check_probes(z, tau, eps)
     _check_masks(z.shape[1], mask, action_mask)
     n, q = tau.shape
-    z_q = renoise(z, tau, eps, mask)
-    v = velocity_fn(z_q.reshape(n * q, -1), tau.reshape(n * q))
-    if not isinstance(v, torch.Tensor) or v.shape != (n * q, z.shape[1]):
-        raise ValueError(f"velocity_fn must return [n*Q={n * q}, D_z={z.shape[1]}], got {getattr(v, 'shape', type(v))}")
-    err = (v.reshape(n, q, -1) - target_velocity(z, eps, mask))[..., action_mask].pow(2)
+    v = velocity_fn(_renoise(z, tau, eps, mask).reshape(n * q, -1), tau.reshape(n * q))
+    _check_velocity(v, (n * q, z.shape[1]))
+    err = (v.reshape(n, q, -1) - _target_velocity(z, eps, mask))[..., action_mask].pow(2)
     err = err.sum(-1) if reduction == "sum" else err.mean(-1)
     return err.mean(-1)
 
@@ -95,21 +78,11 @@ def fpo_ratio(loss_old: torch.Tensor, loss_new: torch.Tensor, max_log_ratio: flo
     """`eq:action_fpo_ratio`: rho = exp(L_old - L_new). ``max_log_ratio`` clamps the exponent in
     the forward pass only (straight-through), so one wild probe cannot give Inf or NaN while the
     gradient stays that of the unclamped log-ratio."""
-    if loss_old.shape != loss_new.shape:
-        raise ValueError(f"loss_old {tuple(loss_old.shape)} and loss_new {tuple(loss_new.shape)} differ in shape")
+    _check_losses(loss_old, loss_new, max_log_ratio)
     log_rho = loss_old.detach() - loss_new
     if max_log_ratio is not None:
-        if not max_log_ratio > 0:
-            raise ValueError(f"max_log_ratio must be > 0, got {max_log_ratio!r}")
         log_rho = log_rho + (log_rho.clamp(-max_log_ratio, max_log_ratio) - log_rho).detach()
     return torch.exp(log_rho)
-
-
-def _check_rho_adv(rho, adv, clip_eps):
-    if rho.shape != adv.shape or rho.ndim != 1:
-        raise ValueError(f"rho and adv must both be [n], got {tuple(rho.shape)} and {tuple(adv.shape)}")
-    if not 0 < clip_eps < 1:
-        raise ValueError(f"clip_eps must lie in (0, 1), got {clip_eps!r}")
 
 
 def clipped_objective(rho: torch.Tensor, adv: torch.Tensor, clip_eps: float) -> torch.Tensor:
@@ -133,3 +106,76 @@ def fpo_diagnostics(rho: torch.Tensor, adv: torch.Tensor, clip_eps: float) -> di
         "ratio_max": rho.max().item(),
         "approx_kl": ((rho - 1) - rho.log()).mean().item(),
     }
+
+
+def _shape(x):
+    return tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+
+
+def _check_counts(**counts):
+    for name, val in counts.items():
+        # bool is an Integral too, and numpy's integers register as one.
+        if isinstance(val, bool) or not isinstance(val, numbers.Integral) or val < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {val!r}")
+    return [int(val) for val in counts.values()]
+
+
+def _check_z_eps(z, eps):
+    if not isinstance(z, torch.Tensor) or z.ndim != 2:
+        raise ValueError(f"z must be a tensor [n, D_z], got {_shape(z)}")
+    n, dim = z.shape
+    if not isinstance(eps, torch.Tensor) or eps.ndim != 3 or eps.shape[::2] != z.shape:
+        raise ValueError(f"eps must be a tensor [n={n}, Q, D_z={dim}], got {_shape(eps)}")
+
+
+def _check_probes(z, tau, eps):
+    _check_z_eps(z, eps)
+    if not isinstance(tau, torch.Tensor) or tau.shape != eps.shape[:2]:
+        raise ValueError(f"tau must be a tensor [n, Q] and eps [n, Q, D_z], got tau {_shape(tau)} "
+                         f"and eps {tuple(eps.shape)}")
+
+
+def _check_masks(dim: int, mask, action_mask=None):
+    for name, m in (("mask", mask), ("action_mask", action_mask)):
+        if m is None:
+            continue
+        if not isinstance(m, torch.Tensor) or m.dtype != torch.bool or m.shape != (dim,):
+            raise ValueError(f"{name} must be a bool tensor of shape [{dim}] (D_z), got "
+                             f"{getattr(m, 'dtype', type(m))} {tuple(getattr(m, 'shape', ()))}")
+    if action_mask is not None:
+        if not torch.any(action_mask):
+            raise ValueError("action_mask selects no coordinate")
+        if torch.any(action_mask & ~mask):
+            raise ValueError("action_mask must lie inside mask (scored coordinates are renoised ones)")
+
+
+def _check_velocity(v, shape):
+    if not isinstance(v, torch.Tensor) or v.shape != shape:
+        raise ValueError(f"velocity_fn must return [n*Q={shape[0]}, D_z={shape[1]}], got {_shape(v)}")
+    if not torch.isfinite(v).all():
+        raise ValueError("velocity_fn returned NaN or Inf (the policy update would step on it)")
+
+
+def _check_finite(**tensors):
+    # A NaN here would turn the whole update into NaN without an error.
+    for name, x in tensors.items():
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or Inf")
+
+
+def _check_losses(loss_old, loss_new, max_log_ratio):
+    _check_finite(loss_old=loss_old, loss_new=loss_new)
+    if loss_old.shape != loss_new.shape:
+        raise ValueError(f"loss_old {tuple(loss_old.shape)} and loss_new {tuple(loss_new.shape)} differ in shape")
+    if max_log_ratio is not None and not max_log_ratio > 0:
+        raise ValueError(f"max_log_ratio must be > 0, got {max_log_ratio!r}")
+
+
+def _check_rho_adv(rho, adv, clip_eps):
+    _check_finite(rho=rho, adv=adv)
+    if rho.shape != adv.shape or rho.ndim != 1:
+        raise ValueError(f"rho and adv must both be [n], got {tuple(rho.shape)} and {tuple(adv.shape)}")
+    if not 0 < clip_eps < 1:
+        raise ValueError(f"clip_eps must lie in (0, 1), got {clip_eps!r}")

@@ -7,9 +7,13 @@ Videos are ``[..., T, V, C, H, W]`` on the [0, 255] scale (float or uint8); fram
 The reward compares the WAM's imagined video V^C with the world model's consequence V^W of the same
 actions: pixel MSE at common timestamps (the two streams run at different frame rates) and matching
 resolution, plus, at the final chunk, the distance of V^W's last frame to a goal image.
-Rewards, returns and advantages are ``[B, G, N]`` (groups, members, chunks).
+Rewards, returns and advantages are ``[B, G, N]`` (groups, members, chunks), float32 unless given in
+float64: integer rewards are converted, never truncated.
 """
 from __future__ import annotations
+
+import math
+import numbers
 
 import torch
 import torch.nn.functional as F
@@ -24,6 +28,21 @@ def _as_float(x, name: str, min_dim: int) -> torch.Tensor:
     if not torch.all(torch.isfinite(x)):
         raise ValueError(f"{name} contains NaN or Inf")
     return x
+
+
+def _as_rewards(x, name: str) -> torch.Tensor:
+    x = _as_float(x, name, 3)
+    if x.ndim != 3:
+        raise ValueError(f"{name} must be [B, G, N], got {tuple(x.shape)}")
+    return x
+
+
+def _check_number(name: str, x) -> None:
+    # Range checks alone let NaN through wherever they are written as `x < lo`.
+    if isinstance(x, bool) or not isinstance(x, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {type(x).__name__}")
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {x!r}")
 
 
 def pixel_mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -93,13 +112,14 @@ def combined_reward(r_traj: torch.Tensor, r_goal: torch.Tensor, lam_traj: float,
     ``r_traj`` is ``[B, G, N]``; ``r_goal`` is ``[B, G]`` (the goal reward of the final chunk) or
     ``[B, G, N]``, of which only the last chunk is used: the goal term is zero at earlier chunks.
     """
-    if r_traj.ndim != 3:
-        raise ValueError(f"r_traj must be [B, G, N], got {tuple(r_traj.shape)}")
+    r_traj, r_goal = _as_rewards(r_traj, "r_traj"), _as_float(r_goal, "r_goal", 2)
     if r_goal.shape == r_traj.shape:
         r_goal = r_goal[..., -1]
     if r_goal.shape != r_traj.shape[:2]:
         raise ValueError(f"r_goal must be [B, G] or [B, G, N] matching r_traj {tuple(r_traj.shape)}, "
                          f"got {tuple(r_goal.shape)}")
+    _check_number("lam_traj", lam_traj)
+    _check_number("lam_goal", lam_goal)
     if lam_traj < 0 or lam_goal < 0:
         raise ValueError(f"lam_traj and lam_goal must be >= 0, got {lam_traj}, {lam_goal}")
     r = lam_traj * r_traj.clone()
@@ -109,8 +129,8 @@ def combined_reward(r_traj: torch.Tensor, r_goal: torch.Tensor, lam_traj: float,
 
 def suffix_returns(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
     """`eq:suffix-return`: R_k = sum_{j >= k} gamma^(j - k) r_j along the last (chunk) dim, ``[B, G, N]``."""
-    if rewards.ndim != 3:
-        raise ValueError(f"rewards must be [B, G, N], got {tuple(rewards.shape)}")
+    rewards = _as_rewards(rewards, "rewards")
+    _check_number("gamma", gamma)
     if not 0 <= gamma <= 1:
         raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
     out = torch.empty_like(rewards)
@@ -125,8 +145,8 @@ def group_advantages(returns: torch.Tensor, delta: float = 1e-6) -> torch.Tensor
     """`eq:group-advantage`: A = (R - mu_{b,k}) / (s_{b,k} + delta), mean and population std over
     the G members of group b at chunk k, ``[B, G, N]``. A group whose G returns are equal gets
     exactly zero advantage."""
-    if returns.ndim != 3:
-        raise ValueError(f"returns must be [B, G, N], got {tuple(returns.shape)}")
+    returns = _as_rewards(returns, "returns")
+    _check_number("delta", delta)
     if not delta > 0:
         raise ValueError(f"delta must be > 0, got {delta!r}")
     mu = returns.mean(1, keepdim=True)

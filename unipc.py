@@ -3,13 +3,14 @@
 Paper section: Preliminaries A (`eq:flow-ode`) and Closed-Loop Cross-Model Rollout (the native
 sampler). A pure module: torch only, no project imports, the velocity model a black box.
 
-Convention (DESIGN.md): tau = 0 is noise, tau = 1 is data, z_tau = tau * x + (1 - tau) * eps and
-v = x - eps. UniPC (Zhao et al., 2023) is written for a noise schedule (alpha, sigma); flow matching
-is alpha = tau, sigma = 1 - tau, so the log-SNR is lambda = log(tau / (1 - tau)). The solver works
-in data-prediction (x0) form, x0 = z + (1 - tau) * v: a multistep predictor (UniP) of order p and a
-corrector (UniC) that reuses the model evaluation at the predicted point, so a run costs exactly one
-model call per step. This matches diffusers' ``UniPCMultistepScheduler(prediction_type=
-"flow_prediction", use_flow_sigmas=True, final_sigmas_type="zero")`` on the grid sigma = 1 - tau.
+Convention shared by every module: tau = 0 is noise, tau = 1 is data,
+z_tau = tau * x + (1 - tau) * eps and v = x - eps. UniPC (Zhao et al., 2023) is written for a noise
+schedule (alpha, sigma); flow matching is alpha = tau, sigma = 1 - tau, so the log-SNR is lambda =
+log(tau / (1 - tau)). The solver works in data-prediction (x0) form, x0 = z + (1 - tau) * v: a
+multistep predictor (UniP) of order p and a corrector (UniC) that reuses the model evaluation at the
+predicted point, so a run costs exactly one model call per step. This matches diffusers'
+``UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True,
+final_sigmas_type="zero")`` on the grid sigma = 1 - tau.
 """
 from __future__ import annotations
 
@@ -59,6 +60,14 @@ def _check_taus(taus) -> torch.Tensor:
     return taus
 
 
+def _check_inputs(noise, taus, frozen_mask, frozen_value):
+    """(taus, mask, value) validated, the checks both samplers share."""
+    if not isinstance(noise, torch.Tensor) or noise.ndim < 1:
+        got = f"shape {tuple(noise.shape)}" if isinstance(noise, torch.Tensor) else type(noise).__name__
+        raise ValueError(f"noise must be a tensor [B, ...], got {got}")
+    return (_check_taus(taus), *_frozen(noise, frozen_mask, frozen_value))
+
+
 def _frozen(noise, frozen_mask, frozen_value):
     """Validated (mask, value) broadcast to noise's shape, or (None, None)."""
     if frozen_mask is None and frozen_value is None:
@@ -94,8 +103,7 @@ def _call(velocity_fn, z, tau: float):
 
 def euler_sample(velocity_fn, noise: torch.Tensor, taus, *, frozen_mask=None, frozen_value=None) -> torch.Tensor:
     """Explicit Euler on `eq:flow-ode`: z <- z + (tau' - tau) v(z, tau), the baseline sampler."""
-    taus = _check_taus(taus)
-    mask, value = _frozen(noise, frozen_mask, frozen_value)
+    taus, mask, value = _check_inputs(noise, taus, frozen_mask, frozen_value)
     z = noise if mask is None else torch.where(mask, value, noise)
     for i in range(len(taus) - 1):
         z = z + float(taus[i + 1] - taus[i]) * _call(velocity_fn, z, float(taus[i]))
@@ -157,10 +165,7 @@ def unipc_sample(
         raise ValueError(f"order must be 1, 2 or 3, got {order!r}")
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-    if not isinstance(noise, torch.Tensor) or noise.ndim < 1:
-        raise ValueError("noise must be a tensor [B, ...]")
-    taus = _check_taus(taus)
-    mask, value = _frozen(noise, frozen_mask, frozen_value)
+    taus, mask, value = _check_inputs(noise, taus, frozen_mask, frozen_value)
     keep = (lambda t: t) if mask is None else (lambda t: torch.where(mask, value, t))
 
     n = len(taus) - 1

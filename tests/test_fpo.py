@@ -1,5 +1,6 @@
 import copy
 
+import numpy as np
 import pytest
 import torch
 
@@ -195,3 +196,56 @@ def test_bad_shapes_raise():
         fpo.clipped_objective(torch.ones(3), torch.ones(3), 1.5)
     with pytest.raises(ValueError, match="loss_old"):
         fpo.fpo_ratio(torch.ones(3), torch.ones(4))
+
+
+def test_sample_probes_accepts_numpy_ints_and_rejects_bools():
+    ref = fpo.sample_probes(4, 3, 5, generator=torch.Generator().manual_seed(0))
+    got = fpo.sample_probes(np.int64(4), np.int32(3), np.int64(5), generator=torch.Generator().manual_seed(0))
+    assert all(torch.equal(a, b) for a, b in zip(ref, got))
+    for bad in (True, np.bool_(True)):
+        with pytest.raises(ValueError, match="dim"):
+            fpo.sample_probes(4, 3, bad)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_losses_and_ratios_raise(bad):
+    ok = torch.ones(3)
+    broken = torch.tensor([1.0, bad, 1.0])
+    with pytest.raises(ValueError, match="loss_old contains NaN or Inf"):
+        fpo.fpo_ratio(broken, ok, max_log_ratio=5.0)
+    with pytest.raises(ValueError, match="loss_new contains NaN or Inf"):
+        fpo.fpo_ratio(ok, broken, max_log_ratio=5.0)
+    for fn in (fpo.clipped_objective, fpo.fpo_diagnostics):
+        with pytest.raises(ValueError, match="rho contains NaN or Inf"):
+            fn(broken, ok, 0.2)
+        with pytest.raises(ValueError, match="adv contains NaN or Inf"):
+            fn(ok, broken, 0.2)
+
+
+def test_huge_finite_log_ratio_is_clamped_and_an_unclamped_overflow_is_caught():
+    loss_old, loss_new = torch.tensor([0.0, 0.0]), torch.tensor([-1e4, 1e4])
+    rho = fpo.fpo_ratio(loss_old, loss_new, max_log_ratio=5.0)
+    assert torch.allclose(rho, torch.exp(torch.tensor([5.0, -5.0])))
+    fpo.clipped_objective(rho, torch.ones(2), 0.2)
+    with pytest.raises(ValueError, match="rho contains NaN or Inf"):  # exp(1e4) overflows without the clamp
+        fpo.clipped_objective(fpo.fpo_ratio(loss_old, loss_new), torch.ones(2), 0.2)
+
+
+def test_non_tensor_ratio_inputs_raise_type_error():
+    with pytest.raises(TypeError, match="loss_old"):
+        fpo.fpo_ratio(np.ones(3), torch.ones(3))
+    with pytest.raises(TypeError, match="adv"):
+        fpo.clipped_objective(torch.ones(3), [1.0, 1.0, 1.0], 0.2)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_velocity_raises(bad):
+    z, tau, eps = batch()
+
+    def vel(zq, t):  # broken on one padding coordinate, which the loss never scores
+        v = torch.zeros_like(zq)
+        v[0, -1] = bad
+        return v
+
+    with pytest.raises(ValueError, match="velocity_fn returned NaN or Inf"):
+        fpo.action_cfm_loss(vel, z, tau, eps, MASK, ACTION_MASK)

@@ -132,3 +132,55 @@ def test_bad_input():
         reward.suffix_returns(torch.zeros(1, 2, 3), 1.5)
     with pytest.raises(ValueError, match="returns"):
         reward.group_advantages(torch.zeros(2, 3))
+
+
+def test_integer_rewards_are_converted_not_truncated():
+    R = reward.suffix_returns(torch.tensor([[[1, 2, 3]]]), 0.5)
+    assert R.dtype == torch.float32 and R.tolist() == [[[2.75, 3.5, 3.0]]]
+    assert reward.suffix_returns(torch.ones(1, 1, 2, dtype=torch.float64), 0.5).dtype == torch.float64
+    ints = torch.tensor([[[1, 4], [2, 4], [6, 4]]])
+    A = reward.group_advantages(ints)
+    assert A.dtype == torch.float32 and torch.equal(A, reward.group_advantages(ints.float()))
+    assert torch.equal(A[..., 1], torch.zeros(1, 3))
+    r = reward.combined_reward(torch.tensor([[[-1, -2]]]), torch.tensor([[-3]]), 0.5, 2.0)
+    assert r.dtype == torch.float32 and r.tolist() == [[[-0.5, -7.0]]]
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_rewards_raise_naming_the_argument(bad):
+    good = torch.zeros(2, 3, 4)
+    broken = good.clone()
+    broken[1, 2, 0] = bad  # one member of one group, at an early chunk
+    with pytest.raises(ValueError, match="r_traj contains NaN or Inf"):
+        reward.combined_reward(broken, torch.zeros(2, 3), 1.0, 1.0)
+    with pytest.raises(ValueError, match="r_goal contains NaN or Inf"):
+        reward.combined_reward(good, broken, 1.0, 1.0)
+    with pytest.raises(ValueError, match="r_goal contains NaN or Inf"):
+        reward.combined_reward(good, broken[..., 0], 1.0, 1.0)
+    with pytest.raises(ValueError, match="rewards contains NaN or Inf"):
+        reward.suffix_returns(broken, 0.9)
+    with pytest.raises(ValueError, match="returns contains NaN or Inf"):
+        reward.group_advantages(broken)
+
+
+def test_bad_scalars_and_non_tensors():
+    r = torch.zeros(1, 2, 3)
+    for name, call in [("lam_traj", lambda x: reward.combined_reward(r, r[..., 0], x, 1.0)),
+                       ("lam_goal", lambda x: reward.combined_reward(r, r[..., 0], 1.0, x)),
+                       ("gamma", lambda x: reward.suffix_returns(r, x)),
+                       ("delta", lambda x: reward.group_advantages(r, x))]:
+        for bad in (float("nan"), float("inf")):
+            with pytest.raises(ValueError, match=name):
+                call(bad)
+        with pytest.raises(TypeError, match=name):
+            call("0.5")
+    with pytest.raises(TypeError, match="r_traj"):
+        reward.combined_reward(r.numpy(), r[..., 0], 1.0, 1.0)
+    with pytest.raises(TypeError, match="r_goal"):
+        reward.combined_reward(r, r[..., 0].tolist(), 1.0, 1.0)
+    with pytest.raises(TypeError, match="rewards"):
+        reward.suffix_returns(r.numpy(), 0.5)
+    with pytest.raises(TypeError, match="returns"):
+        reward.group_advantages(r.numpy())
+    with pytest.raises(ValueError, match="rewards"):
+        reward.suffix_returns(torch.zeros(1, 2, 3, 4), 0.5)

@@ -161,6 +161,28 @@ def test_bad_input_names_the_argument():
         unipc.unipc_sample(lambda z, t: z[:, :2], noise, good)
 
 
+
+@pytest.mark.parametrize("sampler", [unipc.euler_sample, unipc.unipc_sample])
+def test_both_samplers_check_the_same_inputs(sampler):
+    noise = torch.zeros(2, 3)
+    v = lambda z, t: z  # noqa: E731
+    good = unipc.time_grid(4)
+    cases = [
+        (dict(noise=noise.numpy(), taus=good), "noise"),
+        (dict(noise=torch.tensor(0.0), taus=good), "noise"),
+        (dict(noise=noise, taus=torch.tensor([0.1, 0.5, 0.9])), r"taus\[-1\]"),
+        (dict(noise=noise, taus=torch.tensor([0.1, float("inf"), 1.0])), "taus"),
+        (dict(noise=noise, taus=good, frozen_mask=torch.zeros(3, 3, dtype=torch.bool), frozen_value=noise), "frozen_mask"),
+        (dict(noise=noise, taus=good, frozen_mask=torch.ones(2, 3, dtype=torch.bool),
+              frozen_value=torch.full((2, 3), float("nan"))), "frozen_value"),
+        (dict(noise=noise, taus=good, frozen_value=noise), "frozen"),
+    ]
+    for kw, match in cases:
+        with pytest.raises(ValueError, match=match):
+            sampler(v, **kw)
+    with pytest.raises(ValueError, match="velocity_fn"):
+        sampler(lambda z, t: z[:, :2], noise, good)
+
 def diffusers_scheduler(order, variant):
     diffusers = pytest.importorskip("diffusers")  # not a dependency: checked where installed
     return diffusers.UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True,
