@@ -4,18 +4,21 @@ Paper section: Experiments / Experimental Setup (the UR5 and its tasks: laptop, 
 
 Both back ends share one interface: ``reset() / observe() / step(chunk) -> Observation`` where a
 chunk is ``[K, 7]`` = six absolute joint targets (rad) plus a gripper command in [0, 1].
-This module imports nothing from the project (DESIGN.md): the rollout uses its kinematics only.
+This module imports nothing from the project: the rollout uses its kinematics only.
 
-``UR5Sim`` needs mujoco; ``UR5Socket`` (a real UR5 or URSim over the real-time interface, port
-30003) needs only the standard library and numpy, so this module imports without mujoco too.
-Safety for the real arm lives in ``UR5Socket``, not in the caller: every commanded q is clamped to
-``JOINT_LIMITS`` and to ``max_joint_speed / servo_hz`` rad per servo tick; an optional box bounds
-the ``tool0`` position; nothing is commanded unless the robot is RUNNING with safety mode NORMAL; a
-safety stop, a stalled state stream or a dropped connection during motion raises and commands no
-further motion; ``stopj`` goes out on ``close()``, on any exception inside ``step`` or ``reset``,
-and at interpreter exit. A protective stop is never unlocked from here: a person clears it on the
-teach pendant. Errors: ``UR5Error`` (base; robot not RUNNING, not a real-time stream, reset
-timeout), ``SafetyStop`` (safety mode not NORMAL), ``WatchdogTimeout`` (no state packet for longer
+Importing it has no side effects and needs only the standard library and numpy. ``UR5Sim`` imports
+mujoco when the first one is made (and only then defaults ``MUJOCO_GL=egl`` and
+``LP_NUM_THREADS=0``); ``UR5Socket`` (a real UR5 or URSim over the real-time interface, port 30003)
+never needs it. Safety for the real arm lives in ``UR5Socket``, not in the caller: every commanded q
+is clamped to ``JOINT_LIMITS`` and to ``max_joint_speed / servo_hz`` rad per servo tick; an
+optional box bounds the ``tool0`` position; nothing is commanded unless the robot is RUNNING with
+safety mode NORMAL; a safety stop, a stalled state stream, a state packet it cannot read, an arm
+that falls behind its command or a dropped connection during motion raises and commands no further
+motion; ``stopj`` goes out on ``close()``, on any exception inside ``step`` or ``reset``, and at
+interpreter exit. A protective stop is never unlocked from here: a person clears it on the teach
+pendant. Errors: ``UR5Error`` (base; robot not RUNNING, not a real-time stream, a bad state
+packet, reset timeout), ``SafetyStop`` (safety mode not NORMAL), ``FollowingError`` (a joint more
+than ``max_following_error`` from its command), ``WatchdogTimeout`` (no state packet for longer
 than ``watchdog`` s), ``ConnectionLost``.
 """
 from __future__ import annotations
@@ -23,6 +26,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import functools
+import importlib.util
 import os
 import socket
 import struct
@@ -34,15 +38,68 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Headless rendering (Mesa/EGL) unless the caller chose a backend; must precede the mujoco import.
-# At 64x64, Mesa llvmpipe's rasteriser threads cost more to synchronise than they save: drawing
-# inline cuts the time per frame by ~40% on a 2-core CPU.
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("LP_NUM_THREADS", "0")
-try:
-    import mujoco  # noqa: E402
-except ImportError:  # the real-arm driver needs only numpy; UR5Sim says what is missing
-    mujoco = None
+
+# --------------------------------------------------------------------------------------------
+# The interface both back ends share.
+# --------------------------------------------------------------------------------------------
+
+JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+# The controller allows +-2 pi on every joint; the elbow is kept to +-pi because beyond it the
+# forearm folds through the upper arm.
+JOINT_LIMITS = np.array([[-2 * np.pi, 2 * np.pi]] * 2 + [[-np.pi, np.pi]] + [[-2 * np.pi, 2 * np.pi]] * 3)
+MAX_JOINT_SPEED = np.pi  # rad/s, the UR5's 180 deg/s
+
+TASKS = ("laptop", "duck", "pusht", "cup")
+CAMERAS = ("front", "wrist", "side")
+CHUNK = 8  # control steps per action chunk: max_chunks counts these
+DEMOS = {"laptop": 40, "duck": 200, "pusht": 150, "cup": 100}  # the paper's demonstration counts
+
+
+@dataclass
+class Observation:
+    """One observation: ``images`` uint8 ``[V, H, W, 3]`` in camera order, ``joints`` ``[6]`` (rad),
+    ``gripper`` in [0, 1], ``tcp`` ``[6]`` (tool0 position + rotation vector), ``time`` (s)."""
+
+    images: np.ndarray
+    joints: np.ndarray
+    gripper: float
+    tcp: np.ndarray
+    time: float
+
+
+def check_chunk(chunk) -> np.ndarray:
+    """A chunk as float64 ``[K, 7]``. Anything but an integer or floating array (bool, complex,
+    strings, objects) raises TypeError; a wrong shape, NaN or Inf raises ValueError; both before
+    anything moves."""
+    try:
+        arr = np.asarray(chunk)
+    except ValueError as e:  # ragged rows
+        raise ValueError(f"chunk must have shape [K, 7] (6 joint targets in rad + gripper): {e}") from e
+    # bool is not an integer type to numpy; a string or complex chunk would otherwise be coerced.
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise TypeError(f"chunk must hold real numbers (an integer or floating array), got dtype {arr.dtype}")
+    arr = arr.astype(np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 7 or arr.shape[0] < 1:
+        raise ValueError(f"chunk must have shape [K, 7] (6 joint targets in rad + gripper), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("chunk contains NaN or Inf; nothing was commanded")
+    return arr
+
+
+def limit_targets(q_start, targets, max_step: float):
+    """Clamp joint targets ``[K, 6]`` to JOINT_LIMITS and to ``max_step`` rad per row from the
+    previous row (starting at ``q_start``). Returns (safe targets, number of clamped values)."""
+    q = np.asarray(q_start, dtype=np.float64).copy()
+    targets = np.asarray(targets, dtype=np.float64)
+    out = np.empty_like(targets)
+    clamped = 0
+    for k, row in enumerate(targets):
+        safe = np.clip(row, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        safe = np.clip(safe, q - max_step, q + max_step)
+        clamped += int(np.count_nonzero(np.abs(safe - row) > 1e-12))
+        out[k] = q = safe
+    return out, clamped
+
 
 # --------------------------------------------------------------------------------------------
 # Kinematics shared by the simulator, the real-arm driver and the rollout's T_a.
@@ -52,12 +109,6 @@ except ImportError:  # the real-arm driver needs only numpy; UR5Sim says what is
 DH_D = np.array([0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823])
 DH_A = np.array([0.0, -0.425, -0.39225, 0.0, 0.0, 0.0])
 DH_ALPHA = np.array([np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0])
-
-JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
-# The controller allows +-2 pi on every joint; the elbow is kept to +-pi because beyond it the
-# forearm folds through the upper arm.
-JOINT_LIMITS = np.array([[-2 * np.pi, 2 * np.pi]] * 2 + [[-np.pi, np.pi]] + [[-2 * np.pi, 2 * np.pi]] * 3)
-MAX_JOINT_SPEED = np.pi  # rad/s, the UR5's 180 deg/s
 
 
 def _as_joints(q, name: str = "q") -> np.ndarray:
@@ -126,56 +177,29 @@ def tcp_pose(q) -> np.ndarray:
     return np.concatenate([T[..., :3, 3], matrix_to_rotvec(T[..., :3, :3])], -1)
 
 
-# --------------------------------------------------------------------------------------------
-# The interface both back ends share.
-# --------------------------------------------------------------------------------------------
+def _yaw_matrix(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-@dataclass
-class Observation:
-    """One observation: ``images`` uint8 ``[V, H, W, 3]`` in camera order, ``joints`` ``[6]`` (rad),
-    ``gripper`` in [0, 1], ``tcp`` ``[6]`` (tool0 position + rotation vector), ``time`` (s)."""
-
-    images: np.ndarray
-    joints: np.ndarray
-    gripper: float
-    tcp: np.ndarray
-    time: float
+def _quat_yaw(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
-def check_chunk(chunk) -> np.ndarray:
-    """A chunk as float64 ``[K, 7]``; a wrong shape, NaN or Inf raises ValueError before anything moves."""
-    arr = np.asarray(chunk, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 7 or arr.shape[0] < 1:
-        raise ValueError(f"chunk must have shape [K, 7] (6 joint targets in rad + gripper), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("chunk contains NaN or Inf; nothing was commanded")
-    return arr
+def _quat_mul(a, b) -> np.ndarray:
+    """The Hamilton product ``a b`` of quaternions (w, x, y, z): rotation ``b``, then ``a``."""
+    (w1, x1, y1, z1), (w2, x2, y2, z2) = a, b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
-def limit_targets(q_start, targets, max_step: float):
-    """Clamp joint targets ``[K, 6]`` to JOINT_LIMITS and to ``max_step`` rad per row from the
-    previous row (starting at ``q_start``). Returns (safe targets, number of clamped values)."""
-    q = np.asarray(q_start, dtype=np.float64).copy()
-    targets = np.asarray(targets, dtype=np.float64)
-    out = np.empty_like(targets)
-    clamped = 0
-    for k, row in enumerate(targets):
-        safe = np.clip(row, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
-        safe = np.clip(safe, q - max_step, q + max_step)
-        clamped += int(np.count_nonzero(np.abs(safe - row) > 1e-12))
-        out[k] = q = safe
-    return out, clamped
+def _wrap(angle):
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
 
 
 # --------------------------------------------------------------------------------------------
 # The MuJoCo simulator: robot, scene and control.
 # --------------------------------------------------------------------------------------------
-
-TASKS = ("laptop", "duck", "pusht", "cup")
-CAMERAS = ("front", "wrist", "side")
-CHUNK = 8  # control steps per action chunk: max_chunks counts these
-DEMOS = {"laptop": 40, "duck": 200, "pusht": 150, "cup": 100}  # the paper's demonstration counts
 
 TIMESTEP = 0.005  # s of physics per mj_step (20 per control step at 10 Hz)
 FINGER_TRAVEL = 0.05  # m per finger: the gripper opens 10 cm (the biggest cup) and closes to 0
@@ -195,6 +219,387 @@ GRIP_RATE = 2.0  # gripper closure per s: each finger moves at most 10 cm/s (Rob
 FEED_FORWARD = 0.8
 SPEED = 0.25  # m/s of the experts' free motions
 YAW_RATE = 1.5  # rad/s of the experts' wrist turns
+
+
+@functools.cache
+def _mujoco():
+    """The mujoco module, imported on first use with the process settings the simulator needs."""
+    # Headless rendering (Mesa/EGL) unless the caller chose a backend; must precede the mujoco import.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    # At 64x64, Mesa llvmpipe's rasteriser threads cost more to synchronise than they save: drawing
+    # inline cuts the time per frame by ~40% on a 2-core CPU.
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    # triton must be loaded before the first renderer. On Mesa's EGL, creating a renderer dlopens
+    # swrast_dri.so with RTLD_GLOBAL, which puts the system's libLLVM (15 on Debian) into the
+    # process's global symbol scope. libtriton.so links its own, newer LLVM statically and exports
+    # those symbols unversioned, so a triton loaded afterwards (torch imports it lazily, e.g. in
+    # torch.optim.AdamW via torch._dynamo) gets its references bound to LLVM 15's definitions (the
+    # global scope is searched first) and its static initialisers segfault on LLVM 15's objects.
+    # Loaded first, libtriton binds to itself, and Mesa's later libraries cannot interpose.
+    with contextlib.suppress(Exception):  # a broken triton install: nothing of it to protect
+        if importlib.util.find_spec("triton") is not None:
+            import triton  # noqa: F401
+    try:
+        import mujoco
+    except ImportError as e:
+        raise ImportError("UR5Sim needs MuJoCo: pip install mujoco") from e
+    return mujoco
+
+
+class UR5Sim:
+    """The simulated UR5 with one task's scene (``task`` in TASKS, ``cameras`` from CAMERAS).
+
+    ``step(chunk)`` holds each row of a ``[K, 7]`` chunk for ``1 / control_hz`` s. Safety, as the
+    real arm needs it: each joint target is clamped to JOINT_LIMITS and to MAX_JOINT_SPEED /
+    control_hz from the previous commanded target (at reset: the home joints), and the gripper
+    command to [0, 1]; ``clamp_count`` counts the clamped values since ``reset`` and
+    ``last_command`` holds the rows actually commanded. Within a control period the joint setpoints
+    ramp linearly from the previous target to the new one (as UR's servoj interpolates), so they
+    never exceed the max speed, and the fingers close at the gripper's own speed (GRIP_RATE).
+    Stepping a chunk at once or row by row is the same. Everything observed after a step (joints,
+    ``tcp``, images, body poses, contacts) is of the same instant.
+
+    Attributes: ``task``, ``instruction``, ``cameras``, ``image_size``, ``control_hz``, ``dt``,
+    ``max_chunks`` (the time limit in chunks of CHUNK steps), ``home``, ``seed`` (of the last reset),
+    ``clamp_count``, ``last_command``; ``model`` and ``data`` are the MuJoCo state (privileged).
+
+    The scene API that the tasks and their experts use (world frame, current state): ``tip()``,
+    ``tcp()``, ``gripper_state()``, ``body_pos``, ``body_yaw``, ``touching``, ``joint_qpos``; for
+    resets ``set_free_body`` and ``set_joint_qpos``; for planning ``ik``, ``plan``, ``grip_yaw`` and
+    ``simulate_on_copy``. ``get_state()`` and ``set_state(snapshot)`` save and restore an episode, so
+    that many rollouts can branch from one reset and be stepped interleaved on one simulator.
+    """
+
+    def __init__(self, task: str, image_size: int = 64, cameras=("front", "wrist"), control_hz: float = 10,
+                 seed: int | None = None):
+        if task not in TASKS:
+            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        if isinstance(cameras, str):
+            raise ValueError(f"cameras must be a sequence of names from {CAMERAS}, got the string {cameras!r}")
+        cameras = tuple(cameras)
+        if not cameras or any(c not in CAMERAS for c in cameras):
+            raise ValueError(f"cameras must be a non-empty sequence of names from {CAMERAS}, got {cameras}")
+        if not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= 1024:
+            raise ValueError(f"image_size must be an int in [8, 1024], got {image_size!r}")
+        substeps = round(1.0 / (control_hz * TIMESTEP)) if control_hz > 0 else 0
+        if substeps < 1 or abs(substeps * TIMESTEP * control_hz - 1.0) > 1e-6:
+            raise ValueError(f"control_hz must divide the physics rate {1 / TIMESTEP:g} Hz, got {control_hz!r}")
+        mujoco = _mujoco()
+        self.task, self.cameras, self.image_size = task, cameras, int(image_size)
+        self.control_hz, self._substeps = float(control_hz), substeps
+        self.dt = 1.0 / self.control_hz
+        self._task = _TASK_TYPES[task]()
+        self.max_chunks = self._task.max_chunks
+        self.model = mujoco.MjModel.from_xml_string(_scene_xml(self._task.xml(), self.image_size))
+        self.data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)  # the experts' IK; never the episode
+        self._copy = mujoco.MjData(self.model)  # where simulate_on_copy runs
+        m = self.model
+        self._arm_q = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
+        self._arm_v = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
+        self._finger_q = np.array([m.jnt_qposadr[m.joint(n).id] for n in ("finger_left", "finger_right")])
+        self._tool0 = m.site("tool0").id
+        self._pinch = m.site("pinch").id
+        self._finger_bodies = {m.body(n).id for n in ("finger_left", "finger_right")}
+        self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        self._state_size = mujoco.mj_stateSize(m, self._state_spec)
+        self._renderer = mujoco.Renderer(m, self.image_size, self.image_size)
+        self._seeds = np.random.default_rng(seed)
+        self.home = HOME.copy()
+        self.reset()
+
+    # -- episode -----------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> Observation:
+        """A fresh randomised scene from ``seed`` (same seed, same state); None draws the next seed
+        from the constructor's seed."""
+        if seed is None:
+            seed = int(self._seeds.integers(2**31))
+        if not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
+        mujoco = _mujoco()
+        self.seed = int(seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self._arm_q] = self.home
+        self._target = np.append(self.home, 0.0)
+        d.ctrl[:] = self._ctrl(self._target)
+        self.instruction = self._task.reset(self, np.random.default_rng(self.seed))
+        mujoco.mj_forward(m, d)
+        self.clamp_count = 0
+        self.last_command = self._target[None].copy()
+        return self.observe()
+
+    def observe(self) -> Observation:
+        d = self.data
+        images = np.empty((len(self.cameras), self.image_size, self.image_size, 3), np.uint8)
+        for v, cam in enumerate(self.cameras):
+            self._renderer.update_scene(d, camera=cam)
+            self._renderer.render(out=images[v])
+        return Observation(images=images, joints=d.qpos[self._arm_q].copy(), gripper=self.gripper_state(),
+                           tcp=self.tcp(), time=float(d.time))
+
+    def step(self, chunk) -> Observation:
+        self.last_command, clamped = self._safe(check_chunk(chunk), self._target[:6])
+        self.clamp_count += clamped
+        self._target = self._physics(self.data, self._target, self.last_command)
+        # mj_step computes positions, contacts and camera poses before it integrates, so they lag
+        # qpos by a substep; this brings them to qpos. The trajectory does not change: the next
+        # mj_step recomputes the same forward dynamics.
+        _mujoco().mj_forward(self.model, self.data)
+        return self.observe()
+
+    def success(self) -> bool:
+        return bool(self._task.success(self))
+
+    def expert_chunk(self, horizon: int = CHUNK) -> np.ndarray:
+        """The scripted expert's next ``[horizon, 7]`` chunk from the current state (privileged)."""
+        if not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+        tips, grips, yaw = self._task.expert(self)
+        rows = self.plan(tips[:horizon], yaw, grips[:horizon])
+        return rows[np.minimum(np.arange(horizon), len(rows) - 1)]  # a plan that ends early holds its end
+
+    def get_state(self) -> _Snapshot:
+        """An opaque snapshot of everything this episode's future depends on: the physics (MuJoCo's
+        mjSTATE_INTEGRATION: time, positions, velocities, controls, the solver's warm start), the
+        body placements a reset chose in the model, the commanded target, ``clamp_count``,
+        ``last_command``, ``seed``, ``instruction`` and the task's per-reset values. The sequence
+        of seeds that ``reset()`` draws is not part of it."""
+        physics = np.empty(self._state_size)
+        _mujoco().mj_getState(self.model, self.data, physics, self._state_spec)
+        return _Snapshot(self.task, physics, self.model.body_pos.copy(), self._target.copy(), self.clamp_count,
+                         self.last_command.copy(), self.seed, self.instruction, dict(vars(self._task)))
+
+    def set_state(self, snapshot: _Snapshot) -> None:
+        """Continue from ``snapshot`` (from ``get_state`` of a simulator of the same task): every
+        later ``step``, ``observe``, ``success`` and ``expert_chunk`` is exactly what it would have
+        been from the moment it was taken. A snapshot can be restored any number of times."""
+        if not isinstance(snapshot, _Snapshot):
+            raise TypeError(f"snapshot must come from UR5Sim.get_state, got {type(snapshot).__name__}")
+        if snapshot.task != self.task:
+            raise ValueError(f"snapshot is of the {snapshot.task!r} task, this simulator runs {self.task!r}")
+        mujoco = _mujoco()
+        self.model.body_pos[:] = snapshot.body_pos
+        mujoco.mj_setState(self.model, self.data, snapshot.physics, self._state_spec)
+        mujoco.mj_forward(self.model, self.data)
+        self._target, self.last_command = snapshot.target.copy(), snapshot.last_command.copy()
+        self.clamp_count, self.seed, self.instruction = snapshot.clamp_count, snapshot.seed, snapshot.instruction
+        vars(self._task).update(snapshot.task_values)
+
+    def set_visual_quality(self, *, shadowsize: int, offsamples: int, numslices: int, numstacks: int) -> None:
+        """Render from now on with these MuJoCo ``<visual><quality>`` settings (a new renderer).
+        The scene's own are cheap on a CPU: no shadow map, no multisampling, 12 slices, 6 stacks."""
+        settings = dict(shadowsize=shadowsize, offsamples=offsamples, numslices=numslices, numstacks=numstacks)
+        for key, value in settings.items():
+            if not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"{key} must be a non-negative int, got {value!r}")
+            setattr(self.model.vis.quality, key, int(value))
+        self._renderer.close()  # its GL buffers were sized for the old settings
+        self._renderer = _mujoco().Renderer(self.model, self.image_size, self.image_size)
+
+    def _safe(self, rows: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, int]:
+        """Checked chunk ``rows`` as commanded after joint targets ``q``: joints clamped to the limits
+        and the speed, gripper to [0, 1]. Returns (safe rows, number of clamped values)."""
+        joints, clamped = limit_targets(q, rows[:, :6], MAX_JOINT_SPEED / self.control_hz)
+        grip = np.clip(rows[:, 6], 0.0, 1.0)
+        return np.column_stack([joints, grip]), clamped + int(np.count_nonzero(grip != rows[:, 6]))
+
+    def _physics(self, d, target: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Physics for safe ``rows`` on MjData ``d`` (the episode, or the copy planning runs on),
+        ramping the setpoints from ``target`` (joints and finger setpoint); returns the new target."""
+        mujoco = _mujoco()
+        ramp = np.arange(1, self._substeps + 1)[:, None] / self._substeps
+        for row in rows:
+            # The fingers move at the gripper's own speed toward the commanded closure.
+            grip = target[6] + np.clip(row[6] - target[6], -GRIP_RATE * self.dt, GRIP_RATE * self.dt)
+            row = np.append(row[:6], grip)
+            start, end = self._ctrl(target), self._ctrl(row)
+            start[6:12] = end[6:12] = FEED_FORWARD * (row[:6] - target[:6]) * self.control_hz
+            for ctrl in start + (end - start) * ramp:
+                d.ctrl[:] = ctrl
+                mujoco.mj_step(self.model, d)
+            target = row
+        return target
+
+    @staticmethod
+    def _ctrl(target: np.ndarray) -> np.ndarray:
+        """Actuator controls for a resting target: joint setpoints, zero velocities, finger setpoints."""
+        return np.concatenate([target[:6], np.zeros(6), [target[6] * FINGER_TRAVEL] * 2])
+
+    # -- the scene, as tasks and experts read and set it -------------------------------------
+
+    def tcp(self) -> np.ndarray:
+        """``tool0`` as position + rotation vector (``Observation.tcp``)."""
+        d = self.data
+        return np.concatenate([d.site_xpos[self._tool0], matrix_to_rotvec(d.site_xmat[self._tool0].reshape(3, 3))])
+
+    def gripper_state(self) -> float:
+        """Measured finger closure in [0, 1] (0 open, 1 closed), the mean of both fingers."""
+        return float(np.mean(self.data.qpos[self._finger_q]) / FINGER_TRAVEL)
+
+    def tip(self) -> np.ndarray:
+        """The pinch point between the finger pads, PINCH along the tool axis from tool0: ``[3]``."""
+        return self.data.site_xpos[self._pinch].copy()
+
+    def body_pos(self, name: str) -> np.ndarray:
+        """Position ``[3]`` of body ``name``'s frame."""
+        return self.data.xpos[self._body(name)].copy()
+
+    def body_yaw(self, name: str) -> float:
+        """Heading of body ``name``'s x axis about world z (rad)."""
+        R = self.data.xmat[self._body(name)].reshape(3, 3)
+        return float(np.arctan2(R[1, 0], R[0, 0]))
+
+    def touching(self, body: str) -> bool:
+        """Whether a finger pad touches ``body``'s geoms."""
+        d, m, b = self.data, self.model, self._body(body)
+        for c in d.contact[:d.ncon]:
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if (b1 == b and b2 in self._finger_bodies) or (b2 == b and b1 in self._finger_bodies):
+                return True
+        return False
+
+    def joint_qpos(self, name: str) -> float:
+        """Position of the hinge (rad) or slide (m) joint ``name``, e.g. the laptop's lid."""
+        return float(self.data.qpos[self._joint_adr(name)])
+
+    def set_joint_qpos(self, name: str, value: float) -> None:
+        """Set the hinge or slide joint ``name`` (for a reset; the observation follows at the next
+        ``mj_forward``, which ``reset`` and ``step`` run)."""
+        self.data.qpos[self._joint_adr(name)] = value
+
+    def set_free_body(self, name: str, pos, yaw: float) -> None:
+        """Place body ``name``, whose first joint is a free joint, at ``pos`` turned ``yaw`` about z
+        (for a reset, like ``set_joint_qpos``)."""
+        m, b = self.model, self._body(name)
+        if m.body_jntnum[b] < 1 or m.jnt_type[m.body_jntadr[b]] != _mujoco().mjtJoint.mjJNT_FREE.value:
+            raise ValueError(f"name must be a free body of the {self.task} scene, got {name!r}")
+        adr = m.jnt_qposadr[m.body_jntadr[b]]
+        self.data.qpos[adr:adr + 3] = pos
+        self.data.qpos[adr + 3:adr + 7] = _quat_yaw(yaw)
+
+    def _body(self, name: str) -> int:
+        if not isinstance(name, str):
+            raise TypeError(f"name must be a body name (str), got {type(name).__name__}")
+        try:
+            return self.model.body(name).id
+        except KeyError:
+            raise ValueError(f"name must be a body of the {self.task} scene, got {name!r}") from None
+
+    def _joint_adr(self, name: str) -> int:
+        if not isinstance(name, str):
+            raise TypeError(f"name must be a joint name (str), got {type(name).__name__}")
+        m = self.model
+        try:
+            j = m.joint(name).id
+        except KeyError:
+            raise ValueError(f"name must be a joint of the {self.task} scene, got {name!r}") from None
+        if m.jnt_type[j] not in (_mujoco().mjtJoint.mjJNT_HINGE.value, _mujoco().mjtJoint.mjJNT_SLIDE.value):
+            raise ValueError(f"name must be a hinge or slide joint, got the {name!r} joint")
+        return int(m.jnt_qposadr[j])
+
+    # -- planning: the experts' inverse kinematics and look-ahead ----------------------------
+
+    def grip_yaw(self, yaw: float) -> float:
+        """``yaw`` shifted by a multiple of pi to the nearest of the tool's current yaw: the gripper
+        is symmetric, so this avoids needless half turns of wrist_3."""
+        M = self.data.site_xmat[self._tool0].reshape(3, 3) @ R_DOWN.T
+        now = np.arctan2(M[1, 0], M[0, 0])
+        return float(now + (yaw - now + np.pi / 2) % np.pi - np.pi / 2)
+
+    def ik(self, tip, yaw: float, q0) -> np.ndarray:
+        """Joints ``[6]`` that put the pinch point at ``tip`` ``[3]`` with the tool pointing down
+        turned ``yaw``: damped least squares on the tool0 Jacobian (mj_jacSite), from joints ``q0``
+        (50 iterations at most, to 1e-5 m and rad)."""
+        tip = np.asarray(tip, float)
+        if tip.shape != (3,):
+            raise ValueError(f"tip must have shape [3], got {tip.shape}")
+        mujoco, m, d = _mujoco(), self.model, self._scratch
+        R = _yaw_matrix(yaw) @ R_DOWN
+        goal = tip - R[:, 2] * PINCH  # tool0 lies PINCH back along the tool axis
+        jac = np.zeros((6, m.nv))
+        err = np.empty(6)
+        q = np.array(q0, float)
+        for _ in range(50):
+            d.qpos[self._arm_q] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            E = R @ d.site_xmat[self._tool0].reshape(3, 3).T
+            # sin(angle) * axis of the remaining rotation: the exact rotation vector's direction,
+            # and zero only at the goal, at a fraction of its cost.
+            err[:3] = goal - d.site_xpos[self._tool0]
+            err[3:] = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+            if np.max(np.abs(err)) < 1e-5:
+                break
+            mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self._tool0)
+            J = jac[:, self._arm_v]
+            q = q + J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+            q = np.clip(q, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        return q
+
+    def plan(self, tips, yaw: float, grips, q=None) -> np.ndarray:
+        """Chunk rows ``[>= n, 7]`` that move the pinch point through ``tips`` ``[n, 3]`` (IK
+        warm-started along the path from joints ``q``, default the last commanded target) turning the
+        tool toward ``yaw``, with gripper commands ``grips`` ``[n]``. Where a joint would move faster
+        than 80% of MAX_JOINT_SPEED (near the base axis a slow tip can need a fast shoulder), the
+        step is split into rows that do not, so the expert is never clamped."""
+        tips, grips = np.asarray(tips, float), np.asarray(grips, float)
+        if tips.ndim != 2 or tips.shape[1] != 3 or grips.shape != tips.shape[:1]:
+            raise ValueError(f"tips [n, 3] and grips [n] must agree, got {tips.shape} and {grips.shape}")
+        rows, q = [], self._target[:6] if q is None else q
+        M = forward_kinematics(q)[:3, :3] @ R_DOWN.T
+        now, turn = np.arctan2(M[1, 0], M[0, 0]), YAW_RATE * self.dt
+        for tip, grip in zip(tips, grips):
+            now += np.clip(yaw - now, -turn, turn)  # turn the wrist smoothly, not in one row
+            new = self.ik(tip, now, q)
+            parts = max(1, int(np.ceil(np.abs(new - q).max() / (0.8 * MAX_JOINT_SPEED * self.dt))))
+            rows += [np.append(q + (new - q) * (j / parts), grip) for j in range(1, parts + 1)]
+            q = new
+        return np.array(rows)
+
+    def simulate_on_copy(self, q, gripper: float, rows, body: str) -> np.ndarray:
+        """Planning on a copy: the current scene with the arm placed at rest at joints ``q`` and the
+        gripper at closure ``gripper``, then chunk ``rows`` ``[K, 7]`` run as ``step`` would run them
+        (clamped the same way). Returns the planar pose (x, y, yaw) of ``body`` after each row,
+        ``[K, 3]``. The episode is untouched."""
+        q = _as_joints(q, "q")
+        if q.shape != (6,):
+            raise ValueError(f"q must have shape [6], got {q.shape}")
+        if not 0.0 <= gripper <= 1.0:
+            raise ValueError(f"gripper must be in [0, 1], got {gripper!r}")
+        rows, _ = self._safe(check_chunk(rows), q)
+        mujoco, m, d, b = _mujoco(), self.model, self._copy, self._body(body)
+        mujoco.mj_copyData(d, m, self.data)
+        d.qpos[self._arm_q], d.qvel[self._arm_v] = q, 0.0
+        d.qpos[self._finger_q] = gripper * FINGER_TRAVEL
+        target, poses = np.append(q, gripper), np.empty((len(rows), 3))
+        for k, row in enumerate(rows):
+            target = self._physics(d, target, row[None])
+            mujoco.mj_kinematics(m, d)  # the pose at the row's end, not a substep before it
+            R = d.xmat[b].reshape(3, 3)
+            poses[k] = d.xpos[b, 0], d.xpos[b, 1], np.arctan2(R[1, 0], R[0, 0])
+        return poses
+
+
+@dataclass(frozen=True, eq=False)
+class _Snapshot:
+    """What ``UR5Sim.get_state`` saves; callers treat it as opaque."""
+
+    task: str
+    physics: np.ndarray  # mj_getState(mjSTATE_INTEGRATION)
+    body_pos: np.ndarray  # the model's body placements: the duck task's reset moves the basket there
+    target: np.ndarray  # the setpoints the last step ended on
+    clamp_count: int
+    last_command: np.ndarray
+    seed: int
+    instruction: str
+    task_values: dict  # the task's per-reset attributes (replaced at reset, never changed in place)
+
+
+# --------------------------------------------------------------------------------------------
+# The scene as MJCF: robot, table, lights, cameras, actuators.
+# --------------------------------------------------------------------------------------------
 
 
 def _f(x) -> str:
@@ -336,17 +741,9 @@ def _scene_xml(task_xml: str, image_size: int) -> str:
 </mujoco>"""
 
 
-def _yaw_matrix(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _quat_yaw(yaw: float) -> np.ndarray:
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-
-
-def _wrap(angle):
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+# --------------------------------------------------------------------------------------------
+# The four tasks: scene, randomised reset, success from sim state, and a scripted expert.
+# --------------------------------------------------------------------------------------------
 
 
 def _join(*segments) -> tuple[np.ndarray, np.ndarray]:
@@ -366,227 +763,11 @@ def _line(start, goal, step: float) -> np.ndarray:
     return start + (goal - start) * (np.arange(1, n + 1) / n)[:, None]
 
 
-class UR5Sim:
-    """The simulated UR5 with one task's scene (``task`` in TASKS, ``cameras`` from CAMERAS).
-
-    ``step(chunk)`` holds each row of a ``[K, 7]`` chunk for ``1 / control_hz`` s. Safety, as the
-    real arm needs it: each joint target is clamped to JOINT_LIMITS and to MAX_JOINT_SPEED /
-    control_hz from the previous commanded target (at reset: the home joints), and the gripper
-    command to [0, 1]; ``clamp_count`` counts the clamped values since ``reset`` and
-    ``last_command`` holds the rows actually commanded. Within a control period the joint setpoints
-    ramp linearly from the previous target to the new one (as UR's servoj interpolates), so they
-    never exceed the max speed, and the fingers close at the gripper's own speed (GRIP_RATE).
-    Stepping a chunk at once or row by row is the same.
-
-    Attributes: ``task``, ``instruction``, ``cameras``, ``image_size``, ``control_hz``, ``dt``,
-    ``max_chunks`` (the time limit in chunks of CHUNK steps), ``home``, ``seed`` (of the last reset),
-    ``clamp_count``, ``last_command``; ``model`` and ``data`` are the MuJoCo state (privileged).
-    """
-
-    def __init__(self, task: str, image_size: int = 64, cameras=("front", "wrist"), control_hz: float = 10,
-                 seed: int | None = None):
-        if mujoco is None:
-            raise ImportError("UR5Sim needs MuJoCo: pip install mujoco")
-        if task not in TASKS:
-            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
-        if isinstance(cameras, str):
-            raise ValueError(f"cameras must be a sequence of names from {CAMERAS}, got the string {cameras!r}")
-        cameras = tuple(cameras)
-        if not cameras or any(c not in CAMERAS for c in cameras):
-            raise ValueError(f"cameras must be a non-empty sequence of names from {CAMERAS}, got {cameras}")
-        if not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= 1024:
-            raise ValueError(f"image_size must be an int in [8, 1024], got {image_size!r}")
-        substeps = round(1.0 / (control_hz * TIMESTEP)) if control_hz > 0 else 0
-        if substeps < 1 or abs(substeps * TIMESTEP * control_hz - 1.0) > 1e-6:
-            raise ValueError(f"control_hz must divide the physics rate {1 / TIMESTEP:g} Hz, got {control_hz!r}")
-        self.task, self.cameras, self.image_size = task, cameras, int(image_size)
-        self.control_hz, self._substeps = float(control_hz), substeps
-        self.dt = 1.0 / self.control_hz
-        self._task = _TASK_TYPES[task]()
-        self.max_chunks = self._task.max_chunks
-        self.model = mujoco.MjModel.from_xml_string(_scene_xml(self._task.xml(), self.image_size))
-        self.data = mujoco.MjData(self.model)
-        self._scratch = mujoco.MjData(self.model)  # the experts' IK; never the episode
-        self._plan_data = mujoco.MjData(self.model)  # where the pushing expert tries pushes
-        m = self.model
-        self._arm_q = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
-        self._arm_v = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
-        self._finger_q = np.array([m.jnt_qposadr[m.joint(n).id] for n in ("finger_left", "finger_right")])
-        self._tool0 = m.site("tool0").id
-        self._pinch = m.site("pinch").id
-        self._finger_bodies = {m.body(n).id for n in ("finger_left", "finger_right")}
-        self._renderer = mujoco.Renderer(m, self.image_size, self.image_size)
-        self._seeds = np.random.default_rng(seed)
-        self.home = HOME.copy()
-        self.reset()
-
-    # -- episode -----------------------------------------------------------------------------
-
-    def reset(self, seed: int | None = None) -> Observation:
-        """A fresh randomised scene from ``seed`` (same seed, same state); None draws the next seed
-        from the constructor's seed."""
-        if seed is None:
-            seed = int(self._seeds.integers(2**31))
-        if not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
-        self.seed = int(seed)
-        m, d = self.model, self.data
-        mujoco.mj_resetData(m, d)
-        d.qpos[self._arm_q] = self.home
-        self._target = np.append(self.home, 0.0)
-        d.ctrl[:] = self._ctrl(self._target)
-        self.instruction = self._task.reset(self, np.random.default_rng(self.seed))
-        mujoco.mj_forward(m, d)
-        self.clamp_count = 0
-        self.last_command = self._target[None].copy()
-        return self.observe()
-
-    def observe(self) -> Observation:
-        d = self.data
-        images = np.empty((len(self.cameras), self.image_size, self.image_size, 3), np.uint8)
-        for v, cam in enumerate(self.cameras):
-            self._renderer.update_scene(d, camera=cam)
-            self._renderer.render(out=images[v])
-        return Observation(images=images, joints=d.qpos[self._arm_q].copy(), gripper=self.gripper_state(),
-                           tcp=self.tcp(), time=float(d.time))
-
-    def step(self, chunk) -> Observation:
-        arr = check_chunk(chunk)
-        q, clamped = limit_targets(self._target[:6], arr[:, :6], MAX_JOINT_SPEED / self.control_hz)
-        grip = np.clip(arr[:, 6], 0.0, 1.0)
-        self.clamp_count += clamped + int(np.count_nonzero(grip != arr[:, 6]))
-        self.last_command = np.column_stack([q, grip])
-        self._target = self._run(self.data, self._target, self.last_command)
-        return self.observe()
-
-    def success(self) -> bool:
-        return bool(self._task.success(self))
-
-    def expert_chunk(self, horizon: int = CHUNK) -> np.ndarray:
-        """The scripted expert's next ``[horizon, 7]`` chunk from the current state (privileged)."""
-        if not isinstance(horizon, (int, np.integer)) or horizon < 1:
-            raise ValueError(f"horizon must be a positive int, got {horizon!r}")
-        tips, grips, yaw = self._task.expert(self)
-        rows = self._plan(tips[:horizon], yaw, grips[:horizon])
-        return rows[np.minimum(np.arange(horizon), len(rows) - 1)]  # a plan that ends early holds its end
-
-    def _run(self, d: mujoco.MjData, target: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Physics for safe ``rows`` on ``d`` (the episode, or a copy the planner tries pushes on),
-        ramping the setpoints from ``target`` (joints and finger setpoint); returns the new target."""
-        ramp = np.arange(1, self._substeps + 1)[:, None] / self._substeps
-        for row in rows:
-            # The fingers move at the gripper's own speed toward the commanded closure.
-            grip = target[6] + np.clip(row[6] - target[6], -GRIP_RATE * self.dt, GRIP_RATE * self.dt)
-            row = np.append(row[:6], grip)
-            start, end = self._ctrl(target), self._ctrl(row)
-            start[6:12] = end[6:12] = FEED_FORWARD * (row[:6] - target[:6]) * self.control_hz
-            for ctrl in start + (end - start) * ramp:
-                d.ctrl[:] = ctrl
-                mujoco.mj_step(self.model, d)
-            target = row
-        return target
-
-    # -- state the tasks and experts read --------------------------------------------------
-
-    @staticmethod
-    def _ctrl(target: np.ndarray) -> np.ndarray:
-        """Actuator controls for a resting target: joint setpoints, zero velocities, finger setpoints."""
-        return np.concatenate([target[:6], np.zeros(6), [target[6] * FINGER_TRAVEL] * 2])
-
-    def tcp(self) -> np.ndarray:
-        d = self.data
-        return np.concatenate([d.site_xpos[self._tool0], matrix_to_rotvec(d.site_xmat[self._tool0].reshape(3, 3))])
-
-    def gripper_state(self) -> float:
-        """Measured finger closure in [0, 1] (0 open, 1 closed), the mean of both fingers."""
-        return float(np.mean(self.data.qpos[self._finger_q]) / FINGER_TRAVEL)
-
-    def _tip(self) -> np.ndarray:
-        return self.data.site_xpos[self._pinch].copy()
-
-    def _grip_yaw(self, yaw: float) -> float:
-        """``yaw`` shifted by a multiple of pi to the nearest of the tool's current yaw: the gripper
-        is symmetric, so this avoids needless half turns of wrist_3."""
-        M = self.data.site_xmat[self._tool0].reshape(3, 3) @ R_DOWN.T
-        now = np.arctan2(M[1, 0], M[0, 0])
-        return float(now + (yaw - now + np.pi / 2) % np.pi - np.pi / 2)
-
-    def _body_pos(self, name: str) -> np.ndarray:
-        return self.data.xpos[self.model.body(name).id].copy()
-
-    def _body_yaw(self, name: str) -> float:
-        R = self.data.xmat[self.model.body(name).id].reshape(3, 3)
-        return float(np.arctan2(R[1, 0], R[0, 0]))
-
-    def _set_free(self, body: str, pos, yaw: float) -> None:
-        """Place a free body (its joint is the body's first) at ``pos`` turned ``yaw`` about z."""
-        adr = self.model.jnt_qposadr[self.model.body_jntadr[self.model.body(body).id]]
-        self.data.qpos[adr:adr + 3] = pos
-        self.data.qpos[adr + 3:adr + 7] = _quat_yaw(yaw)
-
-    def _touching(self, body: str) -> bool:
-        """Whether a finger pad touches ``body``'s geoms."""
-        d, m, b = self.data, self.model, self.model.body(body).id
-        for c in d.contact[:d.ncon]:
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            if (b1 == b and b2 in self._finger_bodies) or (b2 == b and b1 in self._finger_bodies):
-                return True
-        return False
-
-    # -- the experts' inverse kinematics ---------------------------------------------------
-
-    def _ik(self, tip, yaw: float, q0, iters: int = 50, tol: float = 1e-5) -> np.ndarray:
-        """Joints that put the pinch point at ``tip`` with the tool pointing down turned ``yaw``:
-        damped least squares on the tool0 Jacobian (mj_jacSite), from ``q0``."""
-        m, d = self.model, self._scratch
-        R = _yaw_matrix(yaw) @ R_DOWN
-        goal = np.asarray(tip, float) - R[:, 2] * PINCH  # tool0 lies PINCH back along the tool axis
-        jac = np.zeros((6, m.nv))
-        err = np.empty(6)
-        q = np.array(q0, float)
-        for _ in range(iters):
-            d.qpos[self._arm_q] = q
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            E = R @ d.site_xmat[self._tool0].reshape(3, 3).T
-            # sin(angle) * axis of the remaining rotation: the exact rotation vector's direction,
-            # and zero only at the goal, at a fraction of its cost.
-            err[:3] = goal - d.site_xpos[self._tool0]
-            err[3:] = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-            if np.max(np.abs(err)) < tol:
-                break
-            mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self._tool0)
-            J = jac[:, self._arm_v]
-            q = q + J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
-            q = np.clip(q, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
-        return q
-
-    def _plan(self, tips, goal_yaw: float, grips, q=None) -> np.ndarray:
-        """Chunk rows ``[>= n, 7]`` that move the pinch point through ``tips`` ``[n, 3]`` (IK
-        warm-started along the path from joints ``q``, default the last commanded target) turning the
-        tool toward ``goal_yaw``, with gripper commands ``grips`` ``[n]``. Where a joint would move
-        faster than 80% of MAX_JOINT_SPEED (near the base axis a slow tip can need a fast shoulder),
-        the step is split into rows that do not, so the expert is never clamped."""
-        rows, q = [], self._target[:6] if q is None else q
-        M = forward_kinematics(q)[:3, :3] @ R_DOWN.T
-        yaw, turn = np.arctan2(M[1, 0], M[0, 0]), YAW_RATE * self.dt
-        for tip, grip in zip(tips, grips):
-            yaw += np.clip(goal_yaw - yaw, -turn, turn)  # turn the wrist smoothly, not in one row
-            new = self._ik(tip, yaw, q)
-            parts = max(1, int(np.ceil(np.abs(new - q).max() / (0.8 * MAX_JOINT_SPEED * self.dt))))
-            rows += [np.append(q + (new - q) * (j / parts), grip) for j in range(1, parts + 1)]
-            q = new
-        return np.array(rows)
-
-
-# --------------------------------------------------------------------------------------------
-# The four tasks: scene, randomised reset, success from sim state, and a scripted expert.
-# --------------------------------------------------------------------------------------------
-
-
 class _Task:
     """One task. ``reset`` places the objects from ``rng`` and returns the instruction; ``expert``
-    plans from the current state: pinch points ``[n, 3]``, gripper commands ``[n]`` and a tool yaw."""
+    plans from the current state: pinch points ``[n, 3]``, gripper commands ``[n]`` and a tool yaw.
+    Tasks use only UR5Sim's public scene API. Values a reset chooses are attributes that each reset
+    replaces and nothing changes in place: ``UR5Sim.get_state`` copies them shallowly."""
 
     max_chunks: int
 
@@ -634,16 +815,16 @@ class _Laptop(_Task):
         # The body frame sits on the hinge line, on top of the base; its x axis points from the
         # hinge across the keyboard, away from the robot (yaw pi).
         pos = np.array([-0.40 + rng.uniform(-0.10, 0.10), rng.uniform(-0.15, 0.15), self.BASE_H])
-        sim._set_free("laptop", pos, np.pi + rng.uniform(-1, 1) * np.radians(60))
-        sim.data.qpos[sim.model.jnt_qposadr[sim.model.joint("lid").id]] = np.radians(rng.uniform(95, 115))
+        sim.set_free_body("laptop", pos, np.pi + rng.uniform(-1, 1) * np.radians(60))
+        sim.set_joint_qpos("lid", np.radians(rng.uniform(95, 115)))
         self.start = pos[:2]
         return "close the laptop"
 
     def lid_angle(self, sim) -> float:
-        return float(sim.data.qpos[sim.model.jnt_qposadr[sim.model.joint("lid").id]])
+        return sim.joint_qpos("lid")
 
     def success(self, sim):
-        moved = np.linalg.norm(sim._body_pos("laptop")[:2] - self.start)
+        moved = np.linalg.norm(sim.body_pos("laptop")[:2] - self.start)
         return self.lid_angle(sim) < self.SHUT and moved <= 0.02
 
     def _arc(self, phi, gap):
@@ -658,10 +839,10 @@ class _Laptop(_Task):
 
     def expert(self, sim):
         theta = self.lid_angle(sim)
-        origin, yaw = sim._body_pos("laptop"), sim._body_yaw("laptop")
+        origin, yaw = sim.body_pos("laptop"), sim.body_yaw("laptop")
         R = _yaw_matrix(yaw)
-        tip, step = sim._tip(), SPEED * sim.dt
-        grip_yaw = sim._grip_yaw(yaw + np.pi / 2)  # pads side by side along the hinge: a wide pusher
+        tip, step = sim.tip(), SPEED * sim.dt
+        grip_yaw = sim.grip_yaw(yaw + np.pi / 2)  # pads side by side along the hinge: a wide pusher
         if theta < self.SHUT:  # shut: lift clear of the lid
             return (*_join((_line(tip, tip + [0, 0, max(0.0, 0.25 - tip[2])], step), 1.0)), grip_yaw)
         local = R.T @ (tip - origin)
@@ -690,9 +871,9 @@ def _pick_place(sim: UR5Sim, body: str, grasp, place, hover_z: float) -> list:
     sweep other objects), over ``grasp`` (the pinch point that holds ``body``), open, down, close,
     up, over ``place`` (where the pinch point lets go), down, open. Steps already done are skipped:
     the expert re-plans from whatever state each chunk reaches."""
-    tip, grip, step = sim._tip(), sim.gripper_state(), SPEED * sim.dt
+    tip, grip, step = sim.tip(), sim.gripper_state(), SPEED * sim.dt
     grasp, place = np.asarray(grasp, float), np.asarray(place, float)
-    held = sim._touching(body) and grip > 0.2 and np.linalg.norm((grasp - tip)[:2]) < 0.02
+    held = sim.touching(body) and grip > 0.2 and np.linalg.norm((grasp - tip)[:2]) < 0.02
     hover = lambda p: np.array([p[0], p[1], hover_z])  # noqa: E731
     goal = place if held else grasp
     segments, at = [], tip
@@ -763,23 +944,23 @@ class _Duck(_Task):
             if clear(p, basket, 0.17, 0.13) and all(clear(p, q, 0.11, 0.075) for q in spots):
                 spots.append(p)
         for name, p in zip(self.COLORS, spots):
-            sim._set_free(f"duck_{name}", [p[0], p[1], 0.0], rng.uniform(-np.pi, np.pi))
+            sim.set_free_body(f"duck_{name}", [p[0], p[1], 0.0], rng.uniform(-np.pi, np.pi))
         self.color = tuple(self.COLORS)[sim.seed % len(self.COLORS)]
         return f"put the {self.color} duck in the basket"
 
     def _in_basket(self, sim, name) -> bool:
-        rel = sim._body_pos(f"duck_{name}") - sim.model.body_pos[sim.model.body("basket").id]
+        rel = sim.body_pos(f"duck_{name}") - sim.model.body_pos[sim.model.body("basket").id]
         return bool(np.all(np.abs(rel[:2]) < self.INNER) and rel[2] < self.WALL)
 
     def success(self, sim):
         others = [c for c in self.COLORS if c != self.color]
-        return (self._in_basket(sim, self.color) and not sim._touching(f"duck_{self.color}")
+        return (self._in_basket(sim, self.color) and not sim.touching(f"duck_{self.color}")
                 and not any(self._in_basket(sim, c) for c in others))
 
     def expert(self, sim):
-        duck, tip, yaw = sim._body_pos(f"duck_{self.color}"), sim._tip(), sim._grip_yaw(0.0)
+        duck, tip, yaw = sim.body_pos(f"duck_{self.color}"), sim.tip(), sim.grip_yaw(0.0)
         basket = sim.model.body_pos[sim.model.body("basket").id]
-        if self._in_basket(sim, self.color) and not sim._touching(f"duck_{self.color}"):  # delivered
+        if self._in_basket(sim, self.color) and not sim.touching(f"duck_{self.color}"):  # delivered
             return (*_join((_line(tip, [tip[0], tip[1], self.HOVER], SPEED * sim.dt), 0.0)), yaw)
         # Grasp the body at its middle; let go right over the basket, from carrying height.
         place = [basket[0], basket[1], self.HOVER]
@@ -860,11 +1041,9 @@ class _PushT(_Task):
         inter = sum(_area(_clip_convex(a, b)) for a in self.polygons(pose) for b in goal)
         return inter / sum(_area(b) for b in goal)
 
-    def pose(self, sim, d=None) -> np.ndarray:
-        d = sim.data if d is None else d
-        b = sim.model.body("tee").id
-        R = d.xmat[b].reshape(3, 3)
-        return np.array([d.xpos[b, 0], d.xpos[b, 1], np.arctan2(R[1, 0], R[0, 0])])
+    def pose(self, sim) -> np.ndarray:
+        """The block's planar pose (x, y, yaw)."""
+        return np.append(sim.body_pos("tee")[:2], sim.body_yaw("tee"))
 
     def error(self, pose) -> float:
         return float(np.linalg.norm(pose[:2] - self.GOAL[:2]) + self.ANGLE_WEIGHT * abs(_wrap(pose[2] - self.GOAL[2])))
@@ -874,7 +1053,7 @@ class _PushT(_Task):
             pose = self.GOAL + [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-1, 1) * np.pi / 2]
             if self.coverage(pose) < 0.5:
                 break
-        sim._set_free("tee", [pose[0], pose[1], 0.0], pose[2])
+        sim.set_free_body("tee", [pose[0], pose[1], 0.0], pose[2])
         self._cache = (None, None)
         return "push the T to the target"
 
@@ -922,7 +1101,7 @@ class _PushT(_Task):
         length = float(np.clip(4 * err, 0.01, self.MAX_PUSH))
         tool_x = _yaw_matrix(yaw)[:2, :2] @ R_DOWN[:2, 0]
         best = (np.inf, None)
-        plan, tip_now = sim._plan_data, sim._tip()
+        tip_now = sim.tip()
         for flat in np.argsort(score, axis=None)[::-1][:self.TRIES]:
             i, j = np.unravel_index(flat, score.shape)
             nrm, u = normals[i], np.append(dirs[i, j], 0.0)
@@ -931,15 +1110,11 @@ class _PushT(_Task):
             start = np.array([*(points[i] + nrm * reach), self.PUSH_Z])
             n = int(np.ceil((0.003 + length) / step))
             tips = start + u * step * np.arange(1, n + 1)[:, None]
-            q0 = sim._ik(start, yaw, sim._target[:6])
-            mujoco.mj_copyData(plan, sim.model, sim.data)
-            plan.qpos[sim._arm_q], plan.qvel[sim._arm_v] = q0, 0.0
-            plan.qpos[sim._finger_q] = FINGER_TRAVEL
-            target = np.append(q0, 1.0)
+            q0 = sim.ik(start, yaw, sim.last_command[-1, :6])
+            rows = sim.plan(tips, yaw, np.ones(n), q0)
             travel = 0.002 * np.linalg.norm(start - tip_now)  # between equals, the nearer push
-            for row in sim._plan(tips, yaw, np.ones(n), q0):
-                target = sim._run(plan, target, row[None])
-                cost = self.cost(self.pose(sim, plan)) + travel
+            for row, after in zip(rows, sim.simulate_on_copy(q0, 1.0, rows, "tee")):
+                cost = self.cost(after) + travel
                 if cost < best[0]:
                     T = forward_kinematics(row[:6])
                     best = (cost, (start, u, (T[:3, 3] + T[:3, 2] * PINCH - start) @ u, step))
@@ -947,8 +1122,8 @@ class _PushT(_Task):
         return best[1]
 
     def expert(self, sim):
-        tip = sim._tip()
-        yaw = sim._grip_yaw(0.0)
+        tip = sim.tip()
+        yaw = sim.grip_yaw(0.0)
         if self.success(sim):  # done: lift off the block
             return (*_join((_line(tip, [tip[0], tip[1], self.SAFE_Z + 0.05], SPEED * sim.dt), 1.0)), yaw)
         start, direction, length, step = self._best_push(sim, yaw)
@@ -990,8 +1165,7 @@ class _Cup(_Task):
             walls = []
             for k in range(self.FACETS):
                 a = 2 * np.pi * k / self.FACETS
-                quat = np.empty(4)
-                mujoco.mju_mulQuat(quat, _quat_yaw(a), np.array([np.cos(tilt / 2), 0, np.sin(tilt / 2), 0]))
+                quat = _quat_mul(_quat_yaw(a), [np.cos(tilt / 2), 0.0, np.sin(tilt / 2), 0.0])
                 rho = (rb + r) / 2 - t / 2
                 # Walls start 2 mm up: the cup stands on its bottom alone (few contacts).
                 walls.append(f'<geom class="object" type="box" size="{t / 2} {width / 2} {half}" '
@@ -1016,26 +1190,26 @@ class _Cup(_Task):
             if all(np.linalg.norm(p - q) > 0.13 for q in spots):
                 spots.append(p)
         for i, p in enumerate(spots):
-            sim._set_free(f"cup_{i}", [p[0], p[1], 0.0], rng.uniform(-np.pi, np.pi))
+            sim.set_free_body(f"cup_{i}", [p[0], p[1], 0.0], rng.uniform(-np.pi, np.pi))
         return "nest the cups"
 
     def _nested(self, sim, i) -> bool:
         """Cup ``i`` stands upright inside cup ``i - 1``, on its bottom."""
-        inner, outer = sim._body_pos(f"cup_{i}"), sim._body_pos(f"cup_{i - 1}")
+        inner, outer = sim.body_pos(f"cup_{i}"), sim.body_pos(f"cup_{i - 1}")
         upright = sim.data.xmat[sim.model.body(f"cup_{i}").id][8] > np.cos(np.radians(10))
         return bool(upright and np.linalg.norm((inner - outer)[:2]) < 0.01 and 0 < inner[2] - outer[2] < 0.02)
 
     def success(self, sim):
         return (all(self._nested(sim, i) for i in range(1, len(self.RADII)))
-                and not any(sim._touching(f"cup_{i}") for i in range(len(self.RADII))))
+                and not any(sim.touching(f"cup_{i}") for i in range(len(self.RADII))))
 
     def expert(self, sim):
-        tip, yaw = sim._tip(), sim._grip_yaw(0.0)
+        tip, yaw = sim.tip(), sim.grip_yaw(0.0)
         todo = [i for i in range(1, len(self.RADII)) if not self._nested(sim, i)]
         if not todo:  # the column stands: open and rise
             return (*_join((_line(tip, [tip[0], tip[1], self.HOVER], SPEED * sim.dt), 0.0)), yaw)
         i = todo[0]
-        cup, below = sim._body_pos(f"cup_{i}"), sim._body_pos(f"cup_{i - 1}")
+        cup, below = sim.body_pos(f"cup_{i}"), sim.body_pos(f"cup_{i - 1}")
         # Grasp 1.2 cm under the rim; let go with the pads 5 mm over the rim of the cup below.
         grasp = cup + [0, 0, self.HEIGHTS[i] - 0.012]
         place = below + [0, 0, self.HEIGHTS[i - 1] + 0.025]
@@ -1093,7 +1267,8 @@ def record_episode(env: UR5Sim, policy, seed: int, max_chunks: int | None = None
 
 
 def save_episodes(path, episodes) -> None:
-    """All ``episodes`` (dicts from record_episode) in one compressed npz file at ``path``."""
+    """All ``episodes`` (dicts from record_episode) in one compressed npz file at ``path``. Written to
+    a temporary file beside it and renamed: an interrupted save leaves ``path`` as it was."""
     flat = {"count": np.array(len(episodes))}
     for i, ep in enumerate(episodes):
         missing = (set(_EPISODE_ARRAYS) | set(_EPISODE_SCALARS)) - set(ep)
@@ -1101,13 +1276,22 @@ def save_episodes(path, episodes) -> None:
             raise ValueError(f"episodes[{i}] lacks {sorted(missing)}")
         for key in (*_EPISODE_ARRAYS, *_EPISODE_SCALARS):
             flat[f"{i}/{key}"] = np.asarray(ep[key])
-    with open(path, "wb") as f:  # a file object: numpy would add ".npz" to a bare path
-        np.savez_compressed(f, **flat)
+    path = os.fspath(path)
+    tmp = f"{path}.{os.getpid()}-{os.urandom(4).hex()}.tmp"
+    try:
+        with open(tmp, "xb") as f:  # a file object: numpy would add ".npz" to a bare path
+            np.savez_compressed(f, **flat)
+            f.flush()
+            os.fsync(f.fileno())  # the data is on disk before the name points at it
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):  # interrupted before the rename
+            os.remove(tmp)
 
 
 def load_episodes(path) -> list[dict]:
     """The episodes saved by save_episodes, as the same dicts. A missing file raises
-    FileNotFoundError; a file that is not such an npz raises ValueError naming it."""
+    FileNotFoundError; a file that is not such an npz (e.g. truncated) raises ValueError naming it."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"path {str(path)!r}: no such episode file")
     try:
@@ -1119,7 +1303,8 @@ def load_episodes(path) -> list[dict]:
             ep.update({k: cast(files[f"{i}/{k}"][()]) for k, cast in _EPISODE_SCALARS.items()})
             episodes.append(ep)
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        raise ValueError(f"path {str(path)!r} is not an episode file from save_episodes ({err})") from err
+        raise ValueError(f"path {str(path)!r} is not a complete episode file written by save_episodes ({err}); "
+                         "delete it to record it again") from err
     return episodes
 
 
@@ -1156,6 +1341,11 @@ class UR5Error(RuntimeError):
 
 class SafetyStop(UR5Error):
     """The controller's safety mode is not NORMAL (protective or emergency stop, reduced mode, ...)."""
+
+
+class FollowingError(UR5Error):
+    """A joint fell further behind its command than ``max_following_error`` (blocked, overloaded, or
+    slowed by the pendant's speed slider)."""
 
 
 class WatchdogTimeout(UR5Error):
@@ -1209,10 +1399,17 @@ def parse_state(packet: bytes) -> RobotState:
     def one(offset):
         return struct.unpack_from(">d", packet, offset)[0]
 
+    def mode(offset, name):
+        # A mode is a small whole number sent as a double; round() of Inf would raise OverflowError.
+        value = one(offset)
+        if not (value.is_integer() and abs(value) < 2**31):
+            raise ValueError(f"{name} {value!r} is not a whole number")
+        return int(value)
+
     state = RobotState(time=one(OFFSET_TIME), q_target=six(OFFSET_Q_TARGET),
                        q_actual=six(OFFSET_Q_ACTUAL), qd_actual=six(OFFSET_QD_ACTUAL),
-                       tool_vector=six(OFFSET_TOOL_VECTOR), robot_mode=round(one(OFFSET_ROBOT_MODE)),
-                       safety_mode=round(one(OFFSET_SAFETY_MODE)))
+                       tool_vector=six(OFFSET_TOOL_VECTOR), robot_mode=mode(OFFSET_ROBOT_MODE, "robot mode"),
+                       safety_mode=mode(OFFSET_SAFETY_MODE, "safety mode"))
     # A NaN joint would flow straight into a servoj target.
     if not all(np.all(np.isfinite(v)) for v in (state.time, state.q_target, state.q_actual,
                                                    state.qd_actual, state.tool_vector)):
@@ -1256,13 +1453,18 @@ class UR5Socket:
     (m, base frame) bounds the ``tool0`` position of every commanded q. ``lookahead_time`` and
     ``gain`` go to ``servoj``; ``watchdog`` (s, default 5 servo periods) is the longest tolerated gap
     between state packets; ``connect_timeout`` (s) bounds connecting, the first packet and a blocked
-    send. ``clamp_count`` counts the joint values the safety clamp changed since ``reset()``.
+    send. ``max_following_error`` (rad) is the furthest any joint may be from its last command while
+    a chunk streams (FollowingError beyond it): servoj runs about ``lookahead_time`` behind its
+    target, ~0.05 rad at the default 0.5 rad/s and 0.1 s, so the default 0.1 rad leaves twice that
+    and stops a blocked arm within a fifth of a second at full speed; it must exceed
+    ``max_joint_speed * (lookahead_time + 2 / servo_hz)``. ``clamp_count`` counts the joint values
+    the safety clamp changed since ``reset()``.
     """
 
     def __init__(self, host: str, port: int = 30003, control_hz: float = 10, servo_hz: float = 125,
                  max_joint_speed: float = 0.5, image_fn=None, gripper_fn=None, *, home=None,
                  workspace=None, lookahead_time: float = 0.1, gain: float = 300,
-                 watchdog: float | None = None, connect_timeout: float = 5.0):
+                 watchdog: float | None = None, connect_timeout: float = 5.0, max_following_error: float = 0.1):
         if not 0 < servo_hz <= MAX_SERVO_HZ:
             raise ValueError(f"servo_hz must be in (0, {MAX_SERVO_HZ}], got {servo_hz}")
         if not 0 < control_hz <= servo_hz:
@@ -1276,6 +1478,10 @@ class UR5Socket:
         watchdog = 5.0 / servo_hz if watchdog is None else watchdog
         if not watchdog > 0:
             raise ValueError(f"watchdog must be > 0 s, got {watchdog}")
+        lag = max_joint_speed * (lookahead_time + 2.0 / servo_hz)
+        if not max_following_error > lag:
+            raise ValueError(f"max_following_error must exceed servoj's lag at max_joint_speed, {lag:.3f} rad "
+                             f"(max_joint_speed * (lookahead_time + 2 / servo_hz)), got {max_following_error}")
         if workspace is not None:
             try:
                 box = np.asarray(workspace, dtype=np.float64)
@@ -1288,6 +1494,7 @@ class UR5Socket:
         self.host, self.port = host, port
         self.control_hz, self.servo_hz, self.max_joint_speed = control_hz, servo_hz, max_joint_speed
         self.lookahead_time, self.gain, self.watchdog = lookahead_time, gain, watchdog
+        self.max_following_error = max_following_error
         self.workspace = workspace
         self.image_fn = image_fn
         self.gripper_fn = self._tool_digital_out if gripper_fn is None else gripper_fn
@@ -1321,8 +1528,9 @@ class UR5Socket:
     # ---- state ------------------------------------------------------------------------------
 
     def _read_loop(self) -> None:
+        """Read packets until the connection ends or one cannot be read; the error then reaches
+        every later call (and stops a streaming step at its next tick)."""
         buf = bytearray()
-        error = None
         try:
             while True:
                 try:
@@ -1332,19 +1540,26 @@ class UR5Socket:
                 if not data:
                     raise ConnectionLost(f"{self.host}:{self.port} closed the connection")
                 buf += data
-                packets = split_packets(buf)
-                if packets:  # only the newest state matters; every header was still checked
-                    state = parse_state(packets[-1])
+                try:
+                    packets = split_packets(buf)
+                except ValueError as e:
+                    raise UR5Error(f"{self.host}:{self.port} does not speak the real-time interface: {e}") from e
+                try:
+                    states = [parse_state(p) for p in packets]
+                except ValueError as e:
+                    raise UR5Error(f"bad state packet from {self.host}:{self.port}: {e}; no more motion "
+                                   "is commanded") from e
+                if states:  # only the newest state matters; every packet was still checked
                     with self._cond:
-                        self._state, self._stamp = state, time.monotonic()
+                        self._state, self._stamp = states[-1], time.monotonic()
                         self._count += 1
                         self._cond.notify_all()
-        except ConnectionLost as e:
+        except UR5Error as e:  # ConnectionLost included
             error = e
         except OSError as e:
             error = ConnectionLost(f"connection to {self.host}:{self.port} failed: {e}")
-        except ValueError as e:
-            error = UR5Error(f"{self.host}:{self.port} does not speak the real-time interface: {e}")
+        except Exception as e:  # anything else would end this thread silently and look like a stall
+            error = UR5Error(f"reading the state from {self.host}:{self.port} failed: {e!r}")
         with self._cond:
             if not self._closed:
                 self._error = error
@@ -1366,7 +1581,8 @@ class UR5Socket:
             return self._state
 
     def _live_state(self) -> RobotState:
-        """The newest state, checked, without waiting: once per servo tick."""
+        """The newest state, checked, without waiting: once per servo tick. While streaming, also
+        the following error: how far each joint is from the last servoj target."""
         with self._cond:
             error, state, age = self._error, self._state, time.monotonic() - self._stamp
         if error is not None:
@@ -1375,6 +1591,13 @@ class UR5Socket:
             raise WatchdogTimeout(f"no state packet from {self.host}:{self.port} for {age:.3f} s "
                                   f"(watchdog {self.watchdog:.3f} s): motion stopped")
         check_ready(state)
+        if self._last_cmd is not None:
+            behind = np.abs(self._last_cmd - state.q_actual)
+            j = int(np.argmax(behind))
+            if behind[j] > self.max_following_error:
+                raise FollowingError(f"joint {JOINT_NAMES[j]} is {behind[j]:.4f} rad from its command "
+                                     f"(max_following_error {self.max_following_error} rad): the arm is "
+                                     "blocked, overloaded or slowed on the pendant; motion stopped")
         return state
 
     @property
@@ -1508,7 +1731,7 @@ class UR5Socket:
             if self._last_cmd is not None and time.monotonic() - self._stream_end < self.watchdog:
                 q0 = self._last_cmd
             else:
-                q0 = state.q_actual
+                q0, self._last_cmd = state.q_actual, None  # the old command is no longer followed
             if np.any(q0 < JOINT_LIMITS[:, 0]) or np.any(q0 > JOINT_LIMITS[:, 1]):
                 raise UR5Error(f"the arm is at {q0.round(4).tolist()}, outside JOINT_LIMITS: "
                                "move it inside (reset(), or the pendant) before streaming")
@@ -1575,10 +1798,7 @@ def sim_speed(task: str = "laptop", size: int = 64, cameras=("front", "wrist"), 
     for label in ("fast (ours)", "MuJoCo default"):
         env = UR5Sim(task, image_size=size, cameras=cameras, seed=0)
         if label != "fast (ours)":
-            for key, value in _DEFAULT_QUALITY.items():
-                setattr(env.model.vis.quality, key, value)
-            env._renderer.close()
-            env._renderer = mujoco.Renderer(env.model, size, size)
+            env.set_visual_quality(**_DEFAULT_QUALITY)
         row = np.append(env.home, 0.0)[None]
         env.step(row)  # warm up the GL context
         n = max(1, steps // (1 if label == "fast (ours)" else 20))  # the default is slow
@@ -1594,10 +1814,10 @@ def sim_speed(task: str = "laptop", size: int = 64, cameras=("front", "wrist"), 
 
 
 def _bench(args) -> None:
+    rows = sim_speed(args.task, args.size, args.cameras, args.steps)  # sets the GL defaults it reports
     print(f"task {args.task}, {args.size}x{args.size}, cameras {' '.join(args.cameras)}, {args.steps} control steps "
           f"at 10 Hz ({round(1 / (10 * TIMESTEP))} physics steps each); {os.environ['MUJOCO_GL']}, "
           f"LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')}")
-    rows = sim_speed(args.task, args.size, args.cameras, args.steps)
     print(f"{'settings':16s} {'render ms/frame':>16s} {'frames/s':>9s} {'step+render ms':>15s} {'frames/s/view':>14s}")
     for label, (render, step) in rows.items():
         print(f"{label:16s} {1e3 * render:16.2f} {1 / render:9.0f} {1e3 * step:15.2f} {1 / step:14.0f}")

@@ -4,8 +4,9 @@ It speaks the real-time client interface as documented (int32 length, then the f
 documented order as big-endian doubles), built here from the field list, not from the driver's
 offsets, so the two cross-check. It executes the URScript lines the driver sends (servoj, movej,
 stopj, a secondary program setting a tool output), moves its joints toward the last target at a
-bounded speed, and logs every line with its arrival time. Events (protective stop, stalled stream,
-dropped connection) fire on the n-th servoj line so tests do not race the clock.
+bounded speed (0: an arm that is blocked), and logs every line with its arrival time. Events
+(protective stop, stalled stream, dropped connection, a corrupt robot mode) fire on the n-th servoj
+line so tests do not race the clock.
 """
 from __future__ import annotations
 
@@ -61,8 +62,9 @@ def _joints(text: str) -> np.ndarray:
 
 class FakeURController:
     """Serves one connection. ``lines`` is [(monotonic time, line)], ``malformed`` the lines it
-    could not execute. ``on_servoj(n, event)`` arms ``event`` ("protective_stop", "stall", "drop")
-    for the n-th servoj line; ``event_index`` is then the number of lines logged up to it."""
+    could not execute. ``on_servoj(n, event)`` arms ``event`` ("protective_stop", "stall", "drop",
+    "inf_robot_mode") for the n-th servoj line; ``event_index`` is then the number of lines logged
+    up to it."""
 
     def __init__(self, q0, hz: float = 125, length: int = 1116, speed: float = np.pi,
                  fragment: bool = False, coalesce: int = 1):
@@ -113,7 +115,7 @@ class FakeURController:
                 continue
         else:
             return
-        with conn, contextlib.suppress(OSError):  # the driver hanging up ends the session
+        with conn, contextlib.suppress(OSError):  # the driver hanging up ends the connection
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             period, pending, inbox = 1.0 / self._hz, [], b""
             self._start = next_t = time.monotonic()
@@ -198,5 +200,8 @@ class FakeURController:
             # Stop talking but keep listening, so anything the driver still sends is logged.
             self.streaming = False
             conn.shutdown(socket.SHUT_WR)
+        elif event == "inf_robot_mode":  # a corrupt packet, and every one after it
+            self.robot_mode = float("inf")
+            self._send(conn, self._packet())
         else:
-            raise ValueError(f"event must be protective_stop, stall or drop, got {event!r}")
+            raise ValueError(f"event must be protective_stop, stall, drop or inf_robot_mode, got {event!r}")

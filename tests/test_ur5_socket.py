@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from fake_ur_controller import FakeURController, pack_state
-from ur5 import (JOINT_LIMITS, ConnectionLost, SafetyStop, UR5Error, UR5Socket, WatchdogTimeout, forward_kinematics,
-                 parse_state, split_packets, tcp_pose)
+from ur5 import (JOINT_LIMITS, ConnectionLost, FollowingError, SafetyStop, UR5Error, UR5Socket, WatchdogTimeout,
+                 forward_kinematics, parse_state, split_packets, tcp_pose)
 
 Q0 = np.array([0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])
 SERVO_PERIOD = 1 / 125
@@ -82,6 +82,13 @@ def test_parse_state_rejects_short_inconsistent_and_nan_packets():
         parse_state(bytes(packet))
     with pytest.raises(ValueError, match="NaN"):
         parse_state(pack_state(1116, q_actual=[0, 0, np.nan, 0, 0, 0]))
+
+
+@pytest.mark.parametrize("field", ["robot_mode", "safety_mode"])
+@pytest.mark.parametrize("value", [np.inf, -np.inf, np.nan, 7.5, 1e300])
+def test_parse_state_rejects_modes_that_are_not_whole_numbers(field, value):
+    with pytest.raises(ValueError, match=field.replace("_", " ")):
+        parse_state(pack_state(1116, **{field: value}))
 
 
 def test_split_packets_handles_fragmented_and_coalesced_streams():
@@ -247,6 +254,33 @@ def test_a_dropped_connection_raises_and_nothing_more_is_sent(make):
     assert not any(line.startswith("stopj(") for line in after)
 
 
+def test_a_bad_state_packet_raises_a_clear_error_and_stops(make):
+    fake, arm = make(arm=dict(control_hz=25))  # a 0.5 s watchdog: the error must not wait for it
+    fake.on_servoj(5, "inf_robot_mode")
+    start = time.monotonic()
+    with pytest.raises(UR5Error, match="bad state packet.*robot mode inf") as raised:
+        arm.step(chunk_of(np.linspace(Q0, Q0 + 0.05, 11)[1:]))
+    assert not isinstance(raised.value, WatchdogTimeout)
+    assert time.monotonic() - start < 0.3
+    assert wait_for(lambda: any(line.startswith("stopj(") for line in lines_after(fake, fake.event_index)))
+    assert sum(line.startswith("servoj(") for line in lines_after(fake, fake.event_index)) <= 2
+    with pytest.raises(UR5Error, match="bad state packet"):
+        arm.observe()
+
+
+def test_a_blocked_arm_trips_the_following_error(make):
+    fake, arm = make(speed=0.0, arm=dict(control_hz=25))  # the arm does not move at all
+    target = Q0.copy()
+    target[2] += 0.24  # 0.0032 rad per servo tick, below the speed limit
+    with pytest.raises(FollowingError, match=r"elbow is 0\.1024 rad .*max_following_error 0\.1 rad"):
+        arm.step(chunk_of(np.linspace(Q0, target, 16)[1:]))  # 75 ticks
+    # The check before tick 32 finds the last command 32 * 0.0032 rad ahead: it is not sent.
+    log = fake.servoj_log()
+    assert len(log) == 32
+    np.testing.assert_allclose(log[-1][1], Q0 + [0, 0, 0.1024, 0, 0, 0], atol=1e-9)
+    assert wait_for(lambda: fake.lines[-1][1].startswith("stopj("))
+
+
 def test_workspace_box_refuses_chunks_and_goals_that_leave_it(make):
     p = forward_kinematics(Q0)[:3, 3]
     fake, arm = make(arm=dict(control_hz=25, workspace=[p - 0.05, p + 0.05]))
@@ -376,16 +410,21 @@ def test_connection_problems_are_reported_clearly():
     (dict(servo_hz=0), "servo_hz"), (dict(servo_hz=1000), "servo_hz"), (dict(control_hz=200), "control_hz"),
     (dict(max_joint_speed=4.0), "max_joint_speed"), (dict(max_joint_speed=0), "max_joint_speed"),
     (dict(lookahead_time=0.5), "lookahead_time"), (dict(gain=50), "gain"), (dict(watchdog=0), "watchdog"),
-    (dict(workspace=[[0, 0, 0], [1, 1]]), "workspace"), (dict(home=[0, 0, 4.0, 0, 0, 0]), "home")])
+    (dict(workspace=[[0, 0, 0], [1, 1]]), "workspace"), (dict(home=[0, 0, 4.0, 0, 0, 0]), "home"),
+    (dict(max_following_error=0), "max_following_error"),
+    (dict(max_joint_speed=1.0), "max_following_error"),  # servoj lags 0.116 rad at 1 rad/s: above 0.1
+    (dict(max_following_error=0.05), r"max_following_error.*0\.058 rad")])
 def test_bad_settings_are_refused_before_connecting(kw, name):
     with pytest.raises(ValueError, match=name):
         UR5Socket("127.0.0.1", 9, **kw)  # nothing listens on port 9: the check comes first
 
 
-def test_bad_chunk_commands_nothing(make):
+@pytest.mark.parametrize("bad, error", [(np.zeros((3, 6)), ValueError), (np.ones((3, 7), bool), TypeError),
+                                        (np.ones((3, 7), complex), TypeError), ([["0.1"] * 7] * 3, TypeError)])
+def test_bad_chunk_commands_nothing(make, bad, error):
     fake, arm = make()
-    with pytest.raises(ValueError, match="chunk"):
-        arm.step(np.zeros((3, 6)))
+    with pytest.raises(error, match="chunk"):
+        arm.step(bad)
     assert fake.servoj_log() == []
 
 
@@ -393,7 +432,7 @@ def test_the_driver_imports_without_mujoco():
     # A real-arm user needs the standard library and numpy only.
     script = ("import sys; sys.modules['mujoco'] = None\n"
               "import ur5\n"
-              "assert ur5.mujoco is None and ur5.UR5Socket and ur5.forward_kinematics\n"
+              "assert ur5.UR5Socket and ur5.forward_kinematics(ur5.HOME).shape == (4, 4)\n"
               "try:\n    ur5.UR5Sim('laptop')\nexcept ImportError as e:\n    assert 'mujoco' in str(e)\n"
               "else:\n    raise SystemExit('UR5Sim without mujoco should raise ImportError')\n")
     subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).parents[1], check=True, timeout=60)
