@@ -5,10 +5,15 @@ Paper section: Closed-Loop Cross-Model Rollout (T_a, Ext_obs `eq:model-transitio
 and one batched world-model call; the imagined video V^C is only ever a reward target, the next
 observation always comes from the consequence video V^W.
 
-Time inside a chunk (of H_a control steps at ``control_hz``): the WAM's H_v imagined frames lie at
-``wam.video_times()`` control steps, the world model's T_w frames at ``world_model.frame_times()``
-seconds; both clips end at the chunk's end, and the trajectory reward compares V^C with the part of
-V^W that spans the same interval (``reward.common_frames`` then picks the common moments).
+Time inside a chunk (of H_a control steps at the WAM's ``control_hz``): the WAM's H_v imagined
+frames lie at ``wam.video_times()`` control steps, the world model's T_w frames at
+``world_model.frame_times()`` seconds; both clips end at the chunk's end, and the trajectory reward
+compares V^C with the part of V^W that spans the same interval (``reward.common_frames`` then picks
+the common moments).
+
+The world model is the learned ``ActionConditionedWorldModel`` or ``SimulatorWorldModel``, the
+simulator itself as an oracle: both keep a history per member (``predict`` a chunk's consequence,
+then ``advance``), so rewards, Ext_obs, advantages and FPO never know which one they got.
 """
 from __future__ import annotations
 
@@ -20,7 +25,7 @@ import torch
 import fpo
 import reward
 import ur5
-from wam import Condition
+from wam import FLOW_SHIFT, UNIPC_STEPS, Condition, resize_frames
 
 
 @dataclass
@@ -34,6 +39,13 @@ class Reset:
     goal: np.ndarray
     pose: np.ndarray
     seed: int | None = None
+
+
+def resets_from(episodes: list) -> list:
+    """D_reset from demonstrations: the initial observation of each, its instruction, and its final
+    frame as the goal image I_g* (a predefined visual goal for that reset)."""
+    return [Reset(ep["images"][0], str(ep["instruction"]), ep["images"][-1], np.append(ep["tcp"][0], ep["gripper"][0]),
+                  ep.get("seed")) for ep in episodes]
 
 
 @dataclass
@@ -58,6 +70,7 @@ class Rollout:
     r_traj: torch.Tensor
     r_goal: torch.Tensor
     rewards: torch.Tensor
+    sim_success: torch.Tensor | None = None
 
 
 def resample_poses(knots, src_hz: float, dst_hz: float, num: int) -> np.ndarray:
@@ -97,6 +110,15 @@ def T_a(actions, start_pose, control_hz: float, pose_hz: float) -> torch.Tensor:
     return torch.as_tensor(poses, dtype=torch.float32, device=acts.device)
 
 
+def episode_poses(ep: dict, control_hz: float, pose_hz: float) -> np.ndarray:
+    """The commanded tool0 pose + gripper of a recorded episode at ``pose_hz`` from t = 0,
+    ``[1 + T * pose_hz / control_hz, 7]``: T_a applied to the whole episode, so the world model
+    trains on exactly what the rollout feeds it."""
+    start = np.append(ep["tcp"][0], ep["gripper"][0])
+    stream = T_a(torch.as_tensor(ep["actions"][None]), torch.as_tensor(start[None]), control_hz, pose_hz)
+    return np.concatenate([start[None], stream[0].double().numpy()])
+
+
 def ext_obs(video_w: torch.Tensor) -> np.ndarray:
     """Ext_obs of `eq:model-transition`: the latest multi-view frame of the consequence video
     ``[B, T, V, 3, H, W]`` as the next observation, uint8 ``[B, V, H, W, 3]``."""
@@ -125,7 +147,8 @@ class WorldModelHistory:
         cfg = world_model.config
         self.world_model, self.control_hz = world_model, control_hz
         self.frames = world_model.resize(as_video(images)).expand(-1, 1 + cfg.history_frames, -1, -1, -1, -1)
-        self.poses = torch.as_tensor(poses, dtype=torch.float32)[:, None].expand(-1, cfg.history_poses, -1)
+        self.poses = torch.as_tensor(poses, dtype=torch.float32, device=world_model.device)[:, None].expand(
+            -1, cfg.history_poses, -1)
 
     def predict(self, actions):
         """(V^W ``[M, T_w, V, 3, S, S]``, the commanded future poses ``[M, T_w * pose_hz / frame_hz, 7]``)."""
@@ -138,9 +161,71 @@ class WorldModelHistory:
         self.poses = torch.cat([self.poses, future_poses], 1)[:, -cfg.history_poses:]
 
 
-def consequence_start(wam, world_model, control_hz: float) -> int:
+class SimulatorWorldModel:
+    """The simulator as a perfect world model (the oracle of ``train.py --world-model sim``): the
+    consequence V^W of a chunk is what UR5Sim does with its joint targets (its own limits applied),
+    one frame per control step as the learned model predicts them, resized to ``size`` like the
+    learned model's frames. Reset states are recreated from ``Reset.seed``; one simulator and one
+    renderer serve every member, each member's state restored before its chunk."""
+
+    def __init__(self, task: str, size: int, cameras, image_size: int, chunk: int, control_hz: float):
+        self.sim = ur5.UR5Sim(task, image_size=image_size, cameras=cameras, control_hz=control_hz)
+        self.size, self.chunk, self.control_hz = size, chunk, control_hz
+
+    def frame_times(self) -> list:
+        return [(j + 1) / self.control_hz for j in range(self.chunk)]
+
+    def resize(self, video) -> torch.Tensor:
+        return resize_frames(torch.as_tensor(video), self.size)
+
+
+class SimulatorHistory:
+    """``WorldModelHistory``'s interface over simulator states: member m's state is restored, its
+    chunk stepped row by row and rendered; ``advance`` keeps the states that ``predict`` reached."""
+
+    def __init__(self, oracle: SimulatorWorldModel, resets, group_size: int):
+        if any(r.seed is None for r in resets):
+            raise ValueError("the simulator as world model needs resets with a simulator seed (Reset.seed)")
+        sim, self.oracle = oracle.sim, oracle
+        self.states = []
+        for r in resets:
+            sim.reset(r.seed)
+            self.states += [sim.get_state()] * group_size
+        self.frames = oracle.resize(as_video(np.repeat(np.stack([r.images for r in resets]), group_size, 0)))
+        self.success = torch.zeros(len(self.states), dtype=torch.bool)
+        self._next = None
+
+    def predict(self, actions):
+        sim, rows = self.oracle.sim, actions.detach().cpu().double().numpy()
+        if rows.shape[1] != self.oracle.chunk:
+            raise ValueError(f"actions must be [M, {self.oracle.chunk}, 7], got {tuple(rows.shape)}")
+        frames, states, success = [], [], self.success.clone()
+        for m, chunk in enumerate(rows):
+            sim.set_state(self.states[m])
+            for row in chunk:
+                frames.append(sim.step(row[None]).images)
+                success[m] |= sim.success()
+            states.append(sim.get_state())
+        self._next = states, success
+        video = self.oracle.resize(as_video(np.stack(frames))[:, 0]).reshape(len(rows), len(rows[0]), *self.frames.shape[2:])
+        return video.to(actions.device), None
+
+    def advance(self, video, future_poses) -> None:
+        self.states, self.success = self._next
+        self.frames = video[:, -1:]
+
+
+def start_history(world_model, resets, group_size: int, control_hz: float):
+    """The world model's side of B * G members sharing each reset (`eq:shared-reset`)."""
+    if isinstance(world_model, SimulatorWorldModel):
+        return SimulatorHistory(world_model, resets, group_size)
+    return WorldModelHistory(world_model, np.repeat(np.stack([r.images for r in resets]), group_size, 0),
+                             np.repeat(np.stack([r.pose for r in resets]), group_size, 0), control_hz)
+
+
+def consequence_start(wam, world_model) -> int:
     """Index of V^W's first frame inside V^C's time span (both clips end at the chunk's end)."""
-    t_c = [k / control_hz for k in wam.video_times()]
+    t_c = [k / wam.config.control_hz for k in wam.video_times()]
     t_w = world_model.frame_times()
     if abs(t_c[-1] - t_w[-1]) > 1e-6:
         raise ValueError(f"the WAM's clip ends at {t_c[-1]} s but the world model's at {t_w[-1]} s")
@@ -149,8 +234,8 @@ def consequence_start(wam, world_model, control_hz: float) -> int:
 
 @torch.no_grad()
 def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: int, *, generator=None,
-                        num_steps: int = 10, shift: float = 3.0, num_probes: int = 4, lam_traj: float = 1.0,
-                        lam_goal: float = 1.0, control_hz: float = 10.0) -> Rollout:
+                        num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT, num_probes: int = 4,
+                        lam_traj: float = 1.0, lam_goal: float = 1.0) -> Rollout:
     """Alg. 1 lines 2-10 for B = len(resets) groups of G = ``group_size`` members sharing each reset
     (`eq:shared-reset`), N = ``num_chunks`` chunks: sample (V^C, a, z) with UniPC, predict
     V^W = W(o, T_a(a)), reward, and continue from o' = Ext_obs(V^W) (`eq:model-transition`)."""
@@ -158,11 +243,10 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
         raise ValueError("need at least one reset, group_size >= 1 and num_chunks >= 1")
     B, G, N = len(resets), group_size, num_chunks
     M = B * G
-    start = consequence_start(wam, world_model, control_hz)
+    start = consequence_start(wam, world_model)
     instructions = [r.instruction for r in resets for _ in range(G)]
     goal = world_model.resize(as_video(np.stack([r.goal for r in resets]))[:, 0]).repeat_interleave(G, 0)
-    history = WorldModelHistory(world_model, np.repeat(np.stack([r.images for r in resets]), G, 0),
-                                np.repeat(np.stack([r.pose for r in resets]), G, 0), control_hz)
+    history = start_history(world_model, resets, G, wam.config.control_hz)
     obs = ext_obs(history.frames)  # the model world runs at the world model's resolution from the start
     out = {k: [] for k in ("z", "latent", "words", "actions", "obs", "video_c", "video_w", "r_traj")}
     for _ in range(N):
@@ -189,4 +273,5 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     observations = np.stack(out["obs"], 1).reshape(B, G, N, *obs.shape[1:])
     return Rollout(z=z, cond=cond, probe_tau=probe_tau.to(z.device), probe_eps=probe_eps.to(z.device),
                    actions=grid("actions"), observations=observations, video_c=grid("video_c"),
-                   video_w=grid("video_w"), r_traj=r_traj, r_goal=r_goal, rewards=rewards)
+                   video_w=grid("video_w"), r_traj=r_traj, r_goal=r_goal, rewards=rewards,
+                   sim_success=history.success.reshape(B, G) if isinstance(history, SimulatorHistory) else None)

@@ -1237,6 +1237,47 @@ def hold_policy(obs: Observation) -> np.ndarray:
     return np.append(obs.joints, obs.gripper)[None].repeat(CHUNK, 0)
 
 
+def play_policy(env: UR5Sim, rng: np.random.Generator, i: int):
+    """The policy of play episode ``i``, the non-expert actions a world model must see to judge a
+    policy's actions: every fourth a smooth random joint walk from wherever the arm is with a random
+    gripper, the others the expert's chunk plus a smooth random joint offset (scale 0.05, 0.15 or
+    0.3 rad) and sometimes a flipped gripper."""
+    if i % 4 == 3:
+        def walk(obs):
+            steps = np.cumsum(rng.normal(0, 0.05, (CHUNK, 6)), 0)
+            return np.column_stack([obs.joints + steps, np.full(CHUNK, float(rng.random() < 0.3))])
+
+        return walk
+    scale = rng.choice([0.05, 0.15, 0.3])
+
+    def perturbed(obs):
+        chunk = env.expert_chunk()
+        chunk[:, :6] += rng.normal(0, scale, 6) * np.linspace(0.3, 1.0, len(chunk))[:, None]
+        if rng.random() < 0.1:
+            chunk[:, 6] = 1.0 - chunk[:, 6]
+        return chunk
+
+    return perturbed
+
+
+def collect(task: str, count: int, first_seed: int, kind: str, image_size: int = 64, cameras=("front", "wrist"),
+            log=print) -> list:
+    """``count`` episodes from seeds ``first_seed``.. of the expert (``kind`` "expert", each stopped at
+    its first success) or of ``play_policy`` ("play", the task's whole time limit), with progress."""
+    if kind not in ("expert", "play"):
+        raise ValueError(f"kind must be 'expert' or 'play', got {kind!r}")
+    env = UR5Sim(task, image_size=image_size, cameras=cameras)
+    rng = np.random.default_rng(first_seed)
+    episodes, start = [], time.time()
+    for i in range(count):
+        policy = expert_policy(env) if kind == "expert" else play_policy(env, rng, i)
+        episodes.append(record_episode(env, policy, seed=first_seed + i, stop_on_success=kind == "expert"))
+        if (i + 1) % max(1, count // 5) == 0 or i + 1 == count:
+            el = time.time() - start
+            log(f"  {kind} episodes {i + 1}/{count}  {el:6.1f}s elapsed, ETA {el / (i + 1) * (count - i - 1):6.1f}s")
+    return episodes
+
+
 def record_episode(env: UR5Sim, policy, seed: int, max_chunks: int | None = None,
                    stop_on_success: bool = True) -> dict:
     """Run ``policy(obs) -> chunk [K, 7]`` from ``env.reset(seed)`` and record one observation per
@@ -1276,11 +1317,17 @@ def save_episodes(path, episodes) -> None:
             raise ValueError(f"episodes[{i}] lacks {sorted(missing)}")
         for key in (*_EPISODE_ARRAYS, *_EPISODE_SCALARS):
             flat[f"{i}/{key}"] = np.asarray(ep[key])
+    atomic_write(path, lambda f: np.savez_compressed(f, **flat))  # a file object: numpy adds ".npz" to a bare path
+
+
+def atomic_write(path, write) -> None:
+    """``write(f)`` into a new binary file beside ``path``, then rename it over ``path``: an
+    interrupted write (Ctrl-C, a kill) leaves ``path`` as it was, never half a file."""
     path = os.fspath(path)
     tmp = f"{path}.{os.getpid()}-{os.urandom(4).hex()}.tmp"
     try:
-        with open(tmp, "xb") as f:  # a file object: numpy would add ".npz" to a bare path
-            np.savez_compressed(f, **flat)
+        with open(tmp, "xb") as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())  # the data is on disk before the name points at it
         os.replace(tmp, path)
@@ -1856,10 +1903,9 @@ def _experts(args) -> None:
 
 
 def _collect(args) -> None:
-    env = UR5Sim(args.task, image_size=args.size, cameras=args.cameras, seed=0)
     count = DEMOS[args.task] if args.episodes is None else args.episodes
     start = time.perf_counter()
-    episodes = [record_episode(env, expert_policy(env), seed) for seed in range(args.seed0, args.seed0 + count)]
+    episodes = collect(args.task, count, args.seed0, "expert", args.size, args.cameras)
     wall = time.perf_counter() - start
     save_episodes(args.out, episodes)
     wins = sum(ep["success"] for ep in episodes)

@@ -8,7 +8,7 @@ Latents are normalised pixels: every camera image is resized to ``latent_size`` 
 padded from 7 to ``action_width`` numbers per step. The joint latent z ``[B, D_z]`` is, in order,
 the conditioning frame of every view (clean, frozen while sampling), the H_v future frames of every
 view, and the H_a padded action rows. ``mask`` (M) marks the future video and valid action
-coordinates, ``action_mask`` (P_a) the valid action coordinates (DESIGN.md).
+coordinates, ``action_mask`` (P_a) the valid action coordinates (docs/conventions.md).
 
 Tokens: one per (view, patch) of the conditioning frame, one per (view, patch) tubelet of the H_v
 future frames (the patch through time, as Cosmos and Wan compress time into tokens), and the words
@@ -22,9 +22,8 @@ computed once (``trunk``) and passed to ``velocity(..., trunk_out=...)`` for eve
 from __future__ import annotations
 
 import math
-import os
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -39,6 +38,8 @@ VOCAB = ("<pad>", "<unk>", "close", "the", "laptop", "put", "red", "yellow", "gr
 
 
 X_PRED_MIN_SIGMA = 0.05  # the clip of 1 - tau in the video stream's x-prediction (see trunk)
+# The native sampler's settings (the authors run UniPC with a flow shift): every caller's default.
+UNIPC_STEPS, FLOW_SHIFT = 10, 3.0
 
 
 @dataclass
@@ -50,6 +51,7 @@ class WAMConfig:
     patch: int = 8  # spatial patch of a token
     cameras: tuple = ("front", "wrist")
     chunk: int = 8  # H_a: actions per chunk, one per control step
+    control_hz: float = 10.0  # the control rate: action k of a chunk is reached k / control_hz s after its start
     future_frames: int = 4  # H_v: imagined frames, evenly spaced, the last at the chunk's end (0: no video
     #                         stream at all, the pi0-style action-only baseline of the experiments)
     action_dim: int = 7  # six joint targets (rad) + gripper
@@ -70,6 +72,9 @@ class WAMConfig:
             raise ValueError(f"chunk {self.chunk} must be a multiple of future_frames {self.future_frames}")
         if self.action_width < self.action_dim:
             raise ValueError(f"action_width {self.action_width} must be >= action_dim {self.action_dim}")
+        for name in ("width", "head_width"):
+            if getattr(self, name) % self.heads:
+                raise ValueError(f"{name} {getattr(self, name)} must be a multiple of heads {self.heads}")
 
 
 @dataclass
@@ -107,14 +112,24 @@ def tokenize(texts, vocab=VOCAB, max_words: int = 12) -> torch.Tensor:
     return ids
 
 
+def resize_frames(video: torch.Tensor, size: int) -> torch.Tensor:
+    """Video ``[..., C, H, W]`` to float ``[..., C, size, size]``, one antialiased bilinear resize."""
+    x = video.float()
+    if x.shape[-2:] == (size, size):
+        return x
+    lead = x.shape[:-3]
+    return F.interpolate(x.reshape(-1, *x.shape[-3:]), size=(size, size), mode="bilinear", antialias=True,
+                         align_corners=False).reshape(*lead, x.shape[-3], size, size)
+
+
+def video_frames(images, size: int) -> torch.Tensor:
+    """uint8 camera images ``[T, V, H, W, 3]`` to uint8 video frames ``[T, V, 3, size, size]`` (the same resize)."""
+    return resize_frames(torch.as_tensor(images).permute(0, 1, 4, 2, 3), size).round().clamp(0, 255).to(torch.uint8)
+
+
 def to_latent_frames(video: torch.Tensor, size: int) -> torch.Tensor:
     """Video ``[..., C, H, W]`` on [0, 255] to normalised latent frames ``[..., C, size, size]`` in [-1, 1]."""
-    x = video.float()
-    if x.shape[-2:] != (size, size):
-        lead = x.shape[:-3]
-        x = F.interpolate(x.reshape(-1, *x.shape[-3:]), size=(size, size), mode="bilinear", antialias=True,
-                          align_corners=False).reshape(*lead, x.shape[-3], size, size)
-    return x / 127.5 - 1.0
+    return resize_frames(video, size) / 127.5 - 1.0
 
 
 def _sinusoidal(tau: torch.Tensor, dim: int) -> torch.Tensor:
@@ -381,7 +396,8 @@ class WorldActionModel(nn.Module):
 
     # ---------------------------------------------------------------- sampling and training
     @torch.no_grad()
-    def sample_latent(self, cond: Condition, generator=None, num_steps: int = 10, shift: float = 3.0, order: int = 2):
+    def sample_latent(self, cond: Condition, generator=None, num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT,
+                      order: int = 2):
         """z ~ Pi^z(. | c) with the native UniPC sampler; conditioning frames and padding frozen."""
         B = len(cond)
         noise = torch.randn(B, self.dim, generator=generator).to(self.device)
@@ -392,7 +408,7 @@ class WorldActionModel(nn.Module):
                                   order=order, frozen_mask=frozen, frozen_value=value)
 
     @torch.no_grad()
-    def sample(self, images, instruction, generator=None, num_steps: int = 10, shift: float = 3.0):
+    def sample(self, images, instruction, generator=None, num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT):
         """`eq:wam-output` from observations: (z ``[B, D_z]``, video ``[B, 1 + H_v, V, 3, L, L]``,
         actions ``[B, H_a, 7]``). ``instruction`` is one string for all or a list of B strings."""
         B = len(images)
@@ -420,19 +436,3 @@ class WorldActionModel(nn.Module):
         w = (1.0 - tau[:, None]).clamp_min(X_PRED_MIN_SIGMA) ** 2
         video_loss = (w * err[:, video_coords]).mean() if self.n_fut else 0.0
         return video_loss + err[:, self.action_mask].mean()
-
-    # ---------------------------------------------------------------- checkpoints
-    def save(self, path, **extra) -> None:
-        """Write config, weights (with the action statistics) and ``extra`` atomically."""
-        tmp = f"{path}.tmp"
-        torch.save({"config": asdict(self.config), "state_dict": self.state_dict(), **extra}, tmp)
-        os.replace(tmp, path)
-
-    @classmethod
-    def load(cls, path, map_location="cpu") -> "WorldActionModel":
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-        if not isinstance(ckpt, dict) or "config" not in ckpt or "state_dict" not in ckpt:
-            raise ValueError(f"{path} is not a WorldActionModel checkpoint")
-        model = cls(WAMConfig(**ckpt["config"]))
-        model.load_state_dict(ckpt["state_dict"])
-        return model

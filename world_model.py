@@ -21,8 +21,7 @@ inside, the rotation becomes the continuous 6-d form (two matrix columns).
 """
 from __future__ import annotations
 
-import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -53,6 +52,8 @@ class WMConfig:
         self.cameras = tuple(self.cameras)
         if self.image_size % self.patch:
             raise ValueError(f"image_size {self.image_size} must be a multiple of patch {self.patch}")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} must be a multiple of heads {self.heads}")
         if (self.frames * self.pose_hz / self.frame_hz) % 1:
             raise ValueError("frames * pose_hz / frame_hz must be an integer (poses per call)")
 
@@ -180,17 +181,3 @@ class ActionConditionedWorldModel(nn.Module):
         change = (target - self._frames(batch["images"])[:, -1:]).abs().mean(-3, keepdim=True)
         w = 1.0 + CHANGE_WEIGHT * change
         return (w * (pred - target).pow(2)).mean() / w.mean()
-
-    def save(self, path, **extra) -> None:
-        tmp = f"{path}.tmp"
-        torch.save({"config": asdict(self.config), "state_dict": self.state_dict(), **extra}, tmp)
-        os.replace(tmp, path)
-
-    @classmethod
-    def load(cls, path, map_location="cpu") -> "ActionConditionedWorldModel":
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-        if not isinstance(ckpt, dict) or "config" not in ckpt or "state_dict" not in ckpt:
-            raise ValueError(f"{path} is not an ActionConditionedWorldModel checkpoint")
-        model = cls(WMConfig(**ckpt["config"]))
-        model.load_state_dict(ckpt["state_dict"])
-        return model

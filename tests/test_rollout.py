@@ -1,9 +1,12 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 import rollout
 import ur5
+from test_train import fake_episode
 from wam import WAMConfig, WorldActionModel
 from world_model import ActionConditionedWorldModel, WMConfig
 
@@ -124,6 +127,21 @@ def test_next_observation_comes_from_the_world_model_never_the_imagination():
 
 def test_trajectory_reward_spans_the_same_interval():
     wam, wm = models()
-    assert rollout.consequence_start(wam, wm, 10.0) == 1  # V^C at 0.2 .. 0.8 s, V^W at 0.1 .. 0.8 s
+    assert rollout.consequence_start(wam, wm) == 1  # V^C at 0.2 .. 0.8 s, V^W at 0.1 .. 0.8 s
+    slow = WorldActionModel(replace(wam.config, control_hz=5.0))  # its chunk ends at 1.6 s, the world model's at 0.8 s
     with pytest.raises(ValueError, match="ends"):
-        rollout.consequence_start(wam, wm, 5.0)
+        rollout.consequence_start(slow, wm)
+
+
+def test_pose_stream_hits_the_commanded_targets():
+    ep = fake_episode()
+    stream = rollout.episode_poses(ep, 10, 20)
+    assert np.allclose(stream[0, :6], ep["tcp"][0]) and stream[0, 6] == ep["gripper"][0]
+    assert np.allclose(stream[2::2, :3], ur5.forward_kinematics(ep["actions"][:, :6])[:, :3, 3], atol=1e-5)
+
+
+def test_reset_states_come_from_demonstrations():
+    ep = fake_episode()
+    (r,) = rollout.resets_from([ep])
+    assert isinstance(r, rollout.Reset) and np.array_equal(r.images, ep["images"][0])
+    assert np.array_equal(r.goal, ep["images"][-1]) and np.allclose(r.pose[:6], ep["tcp"][0])

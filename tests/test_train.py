@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 from dataclasses import fields, replace
 
 import numpy as np
@@ -9,13 +10,13 @@ import torch
 import rollout
 import train
 import ur5
-from wam import WorldActionModel
-from world_model import ActionConditionedWorldModel
+from wam import WAMConfig, WorldActionModel
+from world_model import ActionConditionedWorldModel, WMConfig
 
 MICRO = replace(train.Config(), demos=5, play_episodes=5, latent_size=16, wam_width=32, wam_depth=1, head_width=32,
                 head_depth=1, sft_steps=2, sft_batch=4, val_every=2, wm_width=32, wm_depth=1, wm_steps=2, wm_batch=4,
                 iterations=2, groups=2, group_size=2, chunks=2, epochs=2, minibatch=3, unipc_steps=2,
-                eval_episodes=1, pictures=1, rl_lr=1e-3, snapshot_every=1, classifier_steps=2)
+                eval_episodes=1, rl_lr=1e-3, snapshot_every=1)
 
 
 def fake_episode(T=12, seed=0, V=len(MICRO.views)):
@@ -31,7 +32,7 @@ def fake_episode(T=12, seed=0, V=len(MICRO.views)):
 
 def test_chunks_index_frames_actions_and_poses():
     eps = [fake_episode(12, 0, V=2), fake_episode(9, 1, V=2)]
-    data = train.Chunks(eps, size=16)
+    data = train.Chunks(eps, WAMConfig(), WMConfig(image_size=16))
     assert len(data) == 21
     idx = np.array([0, 10, 12, 20])  # episode 0 at t = 0 and 10, episode 1 at t = 0 and 8
     b = data.wam_batch(idx, [2, 4, 6, 8])
@@ -44,7 +45,7 @@ def test_chunks_index_frames_actions_and_poses():
     w = data.wm_batch(idx, wm)
     assert w["images"][:, :, 0, 0, 0, 0].tolist() == [[0, 0], [9, 10], [0, 0], [7, 8]]
     assert w["target"][:, :, 0, 0, 0, 0].tolist()[1] == [11, 12, 12, 12, 12, 12, 12, 12]
-    stream = train.pose_stream(eps[0], 10, 20)
+    stream = rollout.episode_poses(eps[0], 10, 20)
     assert stream.shape == (25, 7)
     assert torch.allclose(w["poses_history"][1], torch.as_tensor(stream[17:21], dtype=torch.float32))
     assert torch.allclose(w["poses_future"][1, :4], torch.as_tensor(stream[21:25], dtype=torch.float32))
@@ -52,31 +53,9 @@ def test_chunks_index_frames_actions_and_poses():
     assert torch.allclose(w["poses_history"][0], torch.as_tensor(stream[0], dtype=torch.float32).expand(4, 7))
 
 
-def test_pose_stream_hits_the_commanded_targets():
-    ep = fake_episode()
-    stream = train.pose_stream(ep, 10, 20)
-    assert np.allclose(stream[0, :6], ep["tcp"][0]) and stream[0, 6] == ep["gripper"][0]
-    assert np.allclose(stream[2::2, :3], ur5.forward_kinematics(ep["actions"][:, :6])[:, :3, 3], atol=1e-5)
-
-
 def test_split_is_four_to_one_by_episode():
     train_eps, test_eps = train.split(list(range(10)))
     assert train_eps == [0, 1, 2, 3, 5, 6, 7, 8] and test_eps == [4, 9]
-
-
-def test_psnr_table_against_the_copy_baseline():
-    eps = [fake_episode(12, s) for s in range(2)]
-    for ep in eps:
-        ep["images"] = ep["images"] * 20  # every frame differs from the last by 20 levels: all pixels change
-    wm = ActionConditionedWorldModel(train.Config(latent_size=16).wm_config())  # zero-initialised: copies the frame
-    res = train.psnr_table(wm, eps, 16)
-    assert res["changed_fraction"] == 1.0
-    assert res["psnr_model"] == pytest.approx(res["psnr_copy_last"]) == pytest.approx(res["psnr_model_changed"])
-    for ep in eps:
-        ep["images"] = np.full_like(ep["images"], 7)
-    res = train.psnr_table(wm, eps, 16)
-    assert res["psnr_copy_last"] == float("inf") and res["psnr_model"] > 100  # float rounding of the [-1, 1] scale
-    assert res["changed_fraction"] == 0 and res["psnr_model_changed"] is None
 
 
 def micro_models(cfg):
@@ -90,7 +69,7 @@ def micro_models(cfg):
 
 
 def micro_resets():
-    return train.resets_from([fake_episode(12, s) for s in range(3)])
+    return rollout.resets_from([fake_episode(12, s) for s in range(3)])
 
 
 def test_rl_updates_only_the_action_head_and_resumes_exactly(tmp_path):
@@ -125,18 +104,18 @@ def test_rl_updates_only_the_action_head_and_resumes_exactly(tmp_path):
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     wam, _ = micro_models(MICRO)
     path = tmp_path / "rl.pt"
-    wam.save(path, iteration=1)
+    train.save_model(str(path), wam, iteration=1)
     before = path.read_bytes()
 
     def crash(obj, f, *a, **k):
-        with open(f, "wb") as fh:
-            fh.write(b"half a checkpoint")
+        f.write(b"half a checkpoint")
         raise KeyboardInterrupt
 
     monkeypatch.setattr(torch, "save", crash)
     with pytest.raises(KeyboardInterrupt):
-        wam.save(path, iteration=2)
+        train.save_model(str(path), wam, iteration=2)
     assert path.read_bytes() == before
+    assert os.listdir(tmp_path) == ["rl.pt"]  # no temporary file left behind
 
 
 def test_reused_trunk_gives_the_same_update(tmp_path):
@@ -156,17 +135,19 @@ def test_reused_trunk_gives_the_same_update(tmp_path):
 def test_micro_pipeline_writes_its_files(tmp_path, capsys):
     summary = train.main(["--task", "laptop"] + sum(
         ([f"--{f.name.replace('_', '-')}", str(getattr(MICRO, f.name))] for f in fields(train.Config)
-         if f.name not in ("task", "out") and getattr(MICRO, f.name) != f.default), []) + ["--out", str(tmp_path)])
-    for name in ("demos.npz", "play.npz", "sft.pt", "world_model.pt", "rl.pt", "metrics.jsonl", "summary.json"):
+         if f.name not in ("task", "out") and getattr(MICRO, f.name) != f.default), []) + ["--out", str(tmp_path),
+                                                                                             "--device", "cpu"])
+    for name in ("demos.npz", "play.npz", "sft.pt", "world_model.pt", "rl.pt", "metrics.jsonl", "summary.json",
+                 "stages.json"):
         assert (tmp_path / name).exists(), name
     assert set(summary["eval"]) == {"sft", "rl"} and summary["eval"]["rl"]["episodes"] == 1
-    strips = os.listdir(tmp_path / "pictures")
-    assert any(s.startswith("sft_ep0_chunk0") for s in strips) and any(s.startswith("rl_ep0") for s in strips)
     out = capsys.readouterr().out
     assert "policy" in out and "wall time" in out
-    res = train.main(["eval", "--checkpoint", str(tmp_path / "rl.pt"), "--episodes", "1", "--unipc-steps", "2"])
+    res = train.main(["eval", "--checkpoint", str(tmp_path / "rl.pt"), "--eval-episodes", "1", "--unipc-steps", "2",
+                      "--device", "cpu"])
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert json.loads(last) == json.loads(json.dumps(res))
+    assert res["sampling_seed"] == summary["eval"]["rl"]["sampling_seed"] == MICRO.seed  # as the run's own evaluation
     assert {"success_rate", "successes", "episodes", "mean_time_s", "mean_control_steps"} <= set(res)
     assert len(res["successful_seeds"]) == res["successes"] and set(res["successful_seeds"]) <= {train.EVAL_SEED}
 
@@ -195,64 +176,169 @@ def test_wilson_interval():
     assert train.wilson(0, 10)[0] == 0.0 and train.wilson(10, 10)[1] == 1.0
 
 
-def test_reset_states_come_from_demonstrations():
-    ep = fake_episode()
-    (r,) = train.resets_from([ep])
-    assert isinstance(r, rollout.Reset) and np.array_equal(r.images, ep["images"][0])
-    assert np.array_equal(r.goal, ep["images"][-1]) and np.allclose(r.pose[:6], ep["tcp"][0])
-
-
-@pytest.fixture(scope="module")
-def micro_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("micro")
-    train.run(replace(MICRO, out=str(out)))
-    return str(out)
-
-
-def test_q1_writes_its_curve(micro_run):
-    res = train.q1(micro_run, inits=2, per_init=1, chunks=1)
-    steps = [r["step"] for r in res["rows"]]
-    assert steps == [1, 2] and all(0 <= r[k] <= 1 for r in res["rows"] for k in ("imagined", "consequence", "simulator"))
-    saved = json.load(open(os.path.join(micro_run, "q1.json")))
-    assert saved["rows"] == res["rows"] and 0 <= saved["classifier"]["accuracy"] <= 1
-    assert os.path.getsize(os.path.join(micro_run, "q1.png")) > 0
-
-
-def test_q3_and_q4_write_their_files(micro_run):
-    res = train.q3(micro_run)
-    assert set(res["curves"]) == {"combined", "traj", "goal"}
-    assert all(len(rows) == MICRO.iterations and "model_success" in rows[0] for rows in res["curves"].values())
-    goal_only = res["curves"]["goal"]
-    assert all(r["r_traj"] != 0 for r in goal_only)  # logged, though that run's reward ignores it
-    assert os.path.exists(os.path.join(micro_run, "q3.png"))
-    q4 = train.q4(micro_run, groups=2, group_size=2)
-    for split_name in ("train", "eval"):
-        assert len(q4[split_name]["reward"]) == 4 and len(q4[split_name]["sim_success"]) == 4
-    for name in ("q4.json", "q4_model.png", "q4_sim.png"):
-        assert os.path.exists(os.path.join(micro_run, name))
-
-
-def test_bench_reports_every_row(micro_run):
-    res = train.bench(micro_run, replace(MICRO, out=micro_run))
-    assert res["rollout_chunks_per_s"]["ratio"] > 0 and res["fpo_update_s"]["ratio"] > 0
-    assert set(res["sampler_rms_error"]) == {"5", "10", "20"}
-    assert res["sim_frames_per_s_per_view"]["ratio"] > 1 and 0 < res["sft"]["fraction_of_peak"] < 1
-
-
-def test_figure_ticks_are_round_and_inside_the_range():
-    assert train._ticks(1, 16) == [(5, "5"), (10, "10"), (15, "15")]
-    assert [label for _, label in train._ticks(6e-17, 0.94)] == ["0", "0.2", "0.4", "0.6", "0.8"]
-    assert [label for _, label in train._ticks(-10700, -5590)] == ["-10000", "-8000", "-6000"]
-
-
-def test_auroc_by_hand():
-    assert train.auroc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == 0.75
-    assert train.auroc([1, 1], [0, 1]) == 0.5 and np.isnan(train.auroc([1, 2], [1, 1]))
-
-
 def test_action_only_baseline_has_no_video_stream(tmp_path):
     cfg = replace(MICRO, out=str(tmp_path)).resolved()
     eps = [fake_episode(12, s) for s in range(5)]
     model = train.train_wam(cfg, eps[:4], eps[4:], train.Log(cfg.out), video=False)
     assert model.n_fut == 0 and model.video_times() == [] and (tmp_path / "action_only.pt").exists()
     assert not (tmp_path / "action_only_step1.pt").exists()
+
+
+# ---- checkpoints --------------------------------------------------------------------------------
+
+
+def test_wam_save_load_round_trip(tmp_path):
+    import test_wam
+
+    model = test_wam.tiny()
+    model.set_action_stats(torch.randn(50, 7))
+    path = str(tmp_path / "wam.pt")
+    train.save_model(path, model, step=7)
+    loaded = train.load_model(path, WorldActionModel)
+    assert loaded.config == model.config
+    assert torch.equal(loaded.action_mean, model.action_mean) and torch.equal(loaded.action_std, model.action_std)
+    z, tau, cond = test_wam.inputs(model)
+    assert torch.equal(loaded.velocity(z, tau, cond), model.velocity(z, tau, cond))
+    assert torch.load(path, weights_only=True)["step"] == 7
+    torch.save({"nothing": 1}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="checkpoint"):
+        train.load_model(str(tmp_path / "bad.pt"), WorldActionModel)
+
+
+def test_world_model_pose_stats_and_save_load(tmp_path):
+    import test_world_model
+
+    model = test_world_model.trained_a_little()
+    model.set_pose_stats(torch.randn(100, 7) * 0.1 + torch.tensor([0.4, 0.1, 0.3, 0, 0, 0, 0]))
+    train.save_model(str(tmp_path / "wm.pt"), model)
+    loaded = train.load_model(str(tmp_path / "wm.pt"), ActionConditionedWorldModel).freeze()
+    assert loaded.config == model.config and torch.equal(loaded.pos_mean, model.pos_mean)
+    frames, ph, pf = test_world_model.inputs()
+    assert torch.equal(loaded.predict(frames, ph, pf), model.freeze().predict(frames, ph, pf))
+
+
+def test_broken_or_foreign_checkpoints_are_named(tmp_path):
+    wam, wm = micro_models(MICRO)
+    good, policy = str(tmp_path / "wm.pt"), str(tmp_path / "sft.pt")
+    train.save_model(good, wm)
+    train.save_model(policy, wam)
+    data = open(good, "rb").read()
+    for name, content in (("empty.pt", b""), ("half.pt", data[: len(data) // 2]),
+                          ("random.pt", np.random.default_rng(0).bytes(4096))):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=f"{name} is not a readable checkpoint.*expected a policy"):
+            train.load_model(str(tmp_path / name), WorldActionModel)
+    with pytest.raises(ValueError, match="wm.pt holds a ActionConditionedWorldModel, expected a policy"):
+        train.load_model(good, WorldActionModel)
+    with pytest.raises(ValueError, match="sft.pt holds a WorldActionModel, expected a world model"):
+        train.load_model(policy, ActionConditionedWorldModel)
+    with pytest.raises(SystemExit):
+        train.main(["eval", "--checkpoint", good])
+
+
+# ---- runs that cannot lie -----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("finished")
+    train.run(replace(MICRO, out=str(out)))
+    return out
+
+
+def test_resume_refuses_files_of_other_settings_before_touching_anything(finished):
+    before = {f: (finished / f).read_bytes() for f in ("config.json", "metrics.jsonl", "stages.json")}
+    with pytest.raises(ValueError, match=r"demos.npz was made with --task 'laptop'.*asks for 'duck'"):
+        train.run(replace(MICRO, out=str(finished), task="duck", seed=7), resume=True)
+    with pytest.raises(ValueError, match=r"sft.pt was made with --seed 0.*asks for 7"):
+        train.run(replace(MICRO, out=str(finished), seed=7), resume=True)
+    with pytest.raises(ValueError, match=r"rl.pt was made with --rl-lr 0.001"):
+        train.run(replace(MICRO, out=str(finished), rl_lr=1e-4), resume=True)
+    with pytest.raises(ValueError, match="holds 2 RL iterations, more than --iterations 1"):
+        train.run(replace(MICRO, out=str(finished), iterations=1), resume=True)
+    assert {f: (finished / f).read_bytes() for f in before} == before
+
+
+def test_fresh_run_refuses_a_run_directory_unless_overwritten(finished, tmp_path, capsys):
+    with pytest.raises(ValueError, match="already holds a run"):
+        train.run(replace(MICRO, out=str(finished)))
+    with pytest.raises(SystemExit):
+        train.main(["--tiny", "--out", str(finished)])
+    assert "--overwrite replaces it" in capsys.readouterr().err
+    out = tmp_path / "again"
+    shutil.copytree(finished, out)
+    (out / "notes.txt").write_text("mine")
+    train.run(replace(MICRO, out=str(out), iterations=1), overwrite=True)
+    rows = [r for r in map(json.loads, open(out / "metrics.jsonl")) if r["stage"] == "rl"]
+    assert [r["iteration"] for r in rows] == [1]  # nothing of the old run is left to be reused
+    assert (out / "notes.txt").read_text() == "mine"  # files that are not the run's are left alone
+
+
+def test_init_from_shares_only_the_stages_that_match(finished, tmp_path):
+    out = tmp_path / "lr"
+    train.run(replace(MICRO, out=str(out), rl_lr=1e-2), init_from=str(finished))
+    for name in ("demos.npz", "play.npz", "sft.pt", "world_model.pt"):
+        assert os.stat(out / name).st_ino == os.stat(finished / name).st_ino, name
+    assert os.stat(out / "rl.pt").st_ino != os.stat(finished / "rl.pt").st_ino
+    assert json.load(open(out / "stages.json"))["rl"]["rl_lr"] == 1e-2
+
+
+def test_a_broken_episode_file_is_named_on_resume(finished, tmp_path):
+    out = tmp_path / "broken"
+    shutil.copytree(finished, out)
+    data = (out / "play.npz").read_bytes()
+    (out / "play.npz").write_bytes(data[: len(data) // 3])
+    with pytest.raises(ValueError, match=r"play.npz.*Delete .*play.npz and rerun with --resume"):
+        train.run(replace(MICRO, out=str(out)), resume=True)
+
+
+BAD_FLAGS = [("--iterations", "-1"), ("--groups", "0"), ("--sft-steps", "0"), ("--val-every", "0"),
+             ("--group-size", "1"), ("--chunks", "0"), ("--probes", "0"), ("--unipc-steps", "0"), ("--epochs", "0"),
+             ("--minibatch", "0"), ("--eval-episodes", "0"), ("--clip-eps", "1.0"), ("--gamma", "1.5"),
+             ("--rl-lr", "nan"), ("--demos", "3"), ("--cameras", "front,top"), ("--device", "tpu"),
+             ("--reward", "both"), ("--lam-goal", "-1"), ("--wam-width", "30")]
+
+
+@pytest.mark.parametrize("flag,value", BAD_FLAGS)
+def test_every_flag_is_checked_before_any_work(tmp_path, capsys, flag, value):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit):
+        train.main(["--tiny", "--out", str(out), flag, value])
+    err = capsys.readouterr().err
+    assert f"{flag} must be" in err or (flag == "--wam-width" and "--wam-width" in err and "multiple" in err), err
+    assert not out.exists()
+
+
+def test_eval_flags_are_checked(finished, capsys):
+    for flag, value in (("--eval-episodes", "0"), ("--unipc-steps", "0"), ("--shift", "0"), ("--eval-first-seed", "-1")):
+        with pytest.raises(SystemExit):
+            train.main(["eval", "--checkpoint", str(finished / "rl.pt"), flag, value])
+        assert f"{flag} must be" in capsys.readouterr().err
+
+
+def test_device_auto_and_missing_cuda():
+    assert train.resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert train.resolve_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="--device must be a device this machine has"):
+            train.resolve_device("cuda")
+
+
+def test_nan_stops_rl_before_anything_is_saved(tmp_path):
+    cfg = replace(MICRO, out=str(tmp_path)).resolved()
+    wam, wm = micro_models(cfg)
+    broken = ActionConditionedWorldModel(wm.config)
+    broken.load_state_dict(wm.state_dict())
+    with torch.no_grad():
+        broken.out.bias.fill_(float("nan"))
+    with pytest.raises(ValueError, match="NaN"):
+        train.rl_stage(cfg, wam, broken.freeze(), micro_resets(), train.Log(cfg.out), resume=False)
+    assert not (tmp_path / "rl.pt").exists()
+    # A NaN gradient stops the update before the optimiser steps on it.
+    wam.freeze_video()
+    head = [p.detach().clone() for p in wam.action_parameters()]
+    wam.action_parameters()[0].register_hook(lambda grad: grad * float("nan"))
+    opt = torch.optim.AdamW(wam.action_parameters(), lr=1e-3)
+    with pytest.raises(FloatingPointError, match="gradient norm nan"):
+        train.rl_iteration(cfg, wam, wm, micro_resets(), opt, 0)
+    assert all(torch.equal(a, b) for a, b in zip(head, wam.action_parameters()))

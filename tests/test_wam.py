@@ -136,22 +136,6 @@ def test_one_sft_step_lowers_the_loss_on_a_fixed_batch():
     assert after.item() < loss.item()
 
 
-def test_save_load_round_trip(tmp_path):
-    model = tiny()
-    model.set_action_stats(torch.randn(50, 7))
-    path = tmp_path / "wam.pt"
-    model.save(path, step=7)
-    loaded = WorldActionModel.load(path)
-    assert loaded.config == model.config
-    assert torch.equal(loaded.action_mean, model.action_mean) and torch.equal(loaded.action_std, model.action_std)
-    z, tau, cond = inputs(model)
-    assert torch.equal(loaded.velocity(z, tau, cond), model.velocity(z, tau, cond))
-    assert torch.load(path, weights_only=True)["step"] == 7
-    torch.save({"nothing": 1}, tmp_path / "bad.pt")
-    with pytest.raises(ValueError, match="checkpoint"):
-        WorldActionModel.load(tmp_path / "bad.pt")
-
-
 def test_bad_input():
     model = tiny()
     with pytest.raises(ValueError, match="images"):

@@ -73,16 +73,6 @@ def test_rotation_6d_is_the_matrix_columns():
     assert torch.allclose(six[1], torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
 
 
-def test_pose_stats_and_save_load(tmp_path):
-    model = trained_a_little()
-    model.set_pose_stats(torch.randn(100, 7) * 0.1 + torch.tensor([0.4, 0.1, 0.3, 0, 0, 0, 0]))
-    model.save(tmp_path / "wm.pt")
-    loaded = ActionConditionedWorldModel.load(tmp_path / "wm.pt").freeze()
-    assert loaded.config == model.config and torch.equal(loaded.pos_mean, model.pos_mean)
-    frames, ph, pf = inputs()
-    assert torch.equal(loaded.predict(frames, ph, pf), model.freeze().predict(frames, ph, pf))
-
-
 def test_bad_input():
     model = ActionConditionedWorldModel(TINY)
     frames, ph, pf = inputs()

@@ -1,0 +1,733 @@
+"""The Results section: the success classifier, Q1-Q4, world-model fidelity, gap pictures, the benchmark.
+
+Paper section: Experiments (Q1 `sec:gap`, Q2 Tables `tab:main_results` / `tab:execution_efficiency`,
+Q3 Fig. `fig:reward_ablation`, Q4 Figs. `fig:reward` / `fig:reward-point`). Each command reads a
+finished run directory of ``python train.py`` and writes its numbers as JSON and its figures as PNG
+next to them; nothing in the method imports this file.
+
+    python experiments.py q1 --run runs/laptop
+    python experiments.py q2 --seeds 0 1 2
+    python experiments.py q3 --run runs/laptop
+    python experiments.py q4 --run runs/laptop
+    python experiments.py fidelity --run runs/laptop
+    python experiments.py gap --run runs/laptop
+    python experiments.py bench --run runs/laptop
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import reward
+import rollout
+import train
+import unipc
+import ur5
+from wam import VOCAB, WorldActionModel, to_latent_frames, tokenize, video_frames
+from world_model import ActionConditionedWorldModel
+
+
+def load_run(run: str):
+    """(Config, frozen world model, training demonstrations) of a finished run directory."""
+    cfg = train.Config(**json.load(open(os.path.join(run, "config.json"))))
+    wm = train.load_model(os.path.join(run, "world_model.pt"), ActionConditionedWorldModel, cfg.device).freeze()
+    return cfg, wm, train.split(ur5.load_episodes(os.path.join(run, "demos.npz")))[0]
+
+
+def read_metrics(path: str, stage: str | None = None) -> list:
+    """The records of a ``metrics.jsonl`` (of one ``stage``), skipping lines torn by a kill."""
+    rows, torn = [], 0
+    with open(path) as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                torn += int(bool(line.strip()))
+    if torn:
+        print(f"{path}: skipped {torn} torn line(s)", file=sys.stderr)
+    return [r for r in rows if stage is None or r.get("stage") == stage]
+
+
+
+# ------------------------------------------------------------------------------------ the success classifier
+
+
+class SuccessClassifier(torch.nn.Module):
+    """The frozen, instruction-conditioned success classifier of the experiments (Q1, Q3, Q4): a
+    small CNN on one multi-view frame ``[B, V, 3, S, S]`` on [0, 255] plus a bag of the
+    instruction's words, giving the logit of ``success()``. Trained on simulator frames with the
+    simulator's labels; it scores imagined and predicted frames alike."""
+
+    def __init__(self, size: int = 32, views: int = 2, width: int = 32):
+        super().__init__()
+        self.vocab, self.size = VOCAB, size
+        c = lambda i, o: torch.nn.Sequential(torch.nn.Conv2d(i, o, 3, 2, 1), torch.nn.GELU())  # noqa: E731
+        self.conv = torch.nn.Sequential(c(3 * views, width), c(width, 2 * width), c(2 * width, 2 * width))
+        self.words = torch.nn.EmbeddingBag(len(VOCAB), 2 * width, mode="mean", padding_idx=0)
+        self.head = torch.nn.Sequential(torch.nn.Linear(4 * width, 64), torch.nn.GELU(), torch.nn.Linear(64, 1))
+
+    def forward(self, frames: torch.Tensor, instructions: list) -> torch.Tensor:
+        x = to_latent_frames(frames, self.size).flatten(1, 2)
+        h = self.conv(x).mean((-2, -1))
+        return self.head(torch.cat([h, self.words(tokenize(instructions, self.vocab))], -1))[:, 0]
+
+    @torch.no_grad()
+    def prob(self, frames, instructions) -> torch.Tensor:
+        return torch.sigmoid(self(torch.as_tensor(frames).float().cpu(), instructions))
+
+
+def _labelled_frames(episodes: list, size: int):
+    frames = torch.cat([video_frames(ep["images"], size) for ep in episodes])
+    labels = torch.as_tensor(np.concatenate([ep["successes"] for ep in episodes]), dtype=torch.float32)
+    texts = [str(ep["instruction"]) for ep in episodes for _ in range(len(ep["images"]))]
+    return frames, labels, texts
+
+
+def train_classifier(train_eps: list, val_eps: list, size: int, steps: int, seed: int, path: str):
+    """Balanced minibatches of labelled simulator frames, blurred and noised at random so that the
+    blurry predictions of the models are not out of distribution; returns (model, held-out accuracy)."""
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    frames, labels, texts = _labelled_frames(train_eps, size)
+    model = SuccessClassifier(size, views=frames.shape[1])
+    pos, neg = torch.nonzero(labels > 0.5)[:, 0], torch.nonzero(labels < 0.5)[:, 0]
+    if len(pos) == 0 or len(neg) == 0:
+        raise ValueError("the classifier needs both successful and failed frames in its training episodes")
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    start = time.time()
+    for step in range(1, steps + 1):
+        idx = torch.cat([pos[torch.randint(len(pos), (32,), generator=g)], neg[torch.randint(len(neg), (32,), generator=g)]])
+        x = frames[idx].float()
+        blur = torch.rand(len(x), generator=g) < 0.5
+        soft = F.interpolate(F.interpolate(x.flatten(1, 2), scale_factor=0.5, mode="area"), size=x.shape[-2:],
+                             mode="bilinear").unflatten(1, x.shape[1:3])
+        x = torch.where(blur[:, None, None, None, None], soft, x)
+        x = (x + torch.randn(x.shape, generator=g) * 255 * 0.1 * torch.rand(len(x), 1, 1, 1, 1, generator=g)).clamp(0, 255)
+        loss = F.binary_cross_entropy_with_logits(model(x, [texts[i] for i in idx]), labels[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % max(1, steps // 4) == 0 or step == steps:
+            print(f"[classifier] step {step:5d}/{steps}  loss {loss.item():.4f}  {train._eta(start, step, steps)}",
+                  flush=True)
+    model.eval()
+    vf, vl, vt = _labelled_frames(val_eps, size)
+    with torch.no_grad():
+        pred = torch.cat([model.prob(vf[s:s + 256], vt[s:s + 256]) for s in range(0, len(vf), 256)]) > 0.5
+    acc = {"accuracy": (pred == (vl > 0.5)).float().mean().item(),
+           "accuracy_success": (pred[vl > 0.5]).float().mean().item() if (vl > 0.5).any() else None,
+           "accuracy_failure": (~pred[vl < 0.5]).float().mean().item(), "frames": len(vl)}
+    ur5.atomic_write(path, lambda f: torch.save({"kind": "SuccessClassifier", "size": size, "views": frames.shape[1],
+                                                 "state_dict": model.state_dict(), **acc}, f))
+    return model, acc
+
+
+def classifier(run: str, steps: int = 1500) -> tuple:
+    """(classifier, its held-out accuracy) of a run: ``classifier.pt`` there, trained on first use
+    from the run's training demonstrations and play data (held-out ones for the accuracy)."""
+    path = os.path.join(run, "classifier.pt")
+    if not os.path.exists(path):
+        cfg = train.Config(**json.load(open(os.path.join(run, "config.json"))))
+        demos = train.split(ur5.load_episodes(os.path.join(run, "demos.npz")))
+        play = train.split(ur5.load_episodes(os.path.join(run, "play.npz")))
+        train_classifier(demos[0] + play[0], demos[1] + play[1], cfg.latent_size, steps, cfg.wm_seed, path)
+    ckpt = train.read_checkpoint(path, SuccessClassifier)
+    model = SuccessClassifier(ckpt["size"], ckpt["views"])
+    model.load_state_dict(ckpt["state_dict"])
+    return model.eval().requires_grad_(False), {k: ckpt[k] for k in ("accuracy", "accuracy_success",
+                                                                       "accuracy_failure", "frames")}
+
+
+def model_success(clf: SuccessClassifier, roll: rollout.Rollout, resets: list) -> torch.Tensor:
+    """The classifier's success probability ``[B, G]`` for the final predicted frame of each rollout."""
+    B, G = roll.r_goal.shape
+    final = roll.video_w[:, :, -1, -1].flatten(0, 1).float()
+    return clf.prob(final, [r.instruction for r in resets for _ in range(G)]).reshape(B, G)
+
+
+# ------------------------------------------------------------------------------------ the truth, which the paper lacked
+
+
+def sim_outcomes(task: str, resets: list, actions: torch.Tensor, image_size: int = 64) -> np.ndarray:
+    """Execute each rollout's action chunks ``[B, G, N, H_a, 7]`` open loop in UR5Sim from its
+    reset's seed; success ``[B, G]`` if ``success()`` holds at any control step."""
+    env = ur5.UR5Sim(task, image_size=image_size, cameras=("front",))
+    B, G = actions.shape[:2]
+    out = np.zeros((B, G), bool)
+    for b in range(B):
+        for i in range(G):
+            env.reset(resets[b].seed)
+            for row in actions[b, i].reshape(-1, 7).cpu().double().numpy():
+                env.step(row[None])
+                if env.success():
+                    out[b, i] = True
+                    break
+    return out
+
+
+def auroc(scores, labels) -> float:
+    """Area under the ROC curve of ``scores`` for binary ``labels`` (ties count one half); NaN
+    when one class is absent."""
+    s, y = np.asarray(scores, float).ravel(), np.asarray(labels, bool).ravel()
+    pos, neg = s[y], s[~y]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    greater = (pos[:, None] > neg[None]).sum() + 0.5 * (pos[:, None] == neg[None]).sum()
+    return float(greater / (len(pos) * len(neg)))
+
+
+def held_out_resets(task: str, count: int, first_seed: int, image_size: int, cameras, goals: bool = True) -> list:
+    """Reset states of UR5Sim seeds first_seed.. (never used for training); with ``goals`` the goal
+    image is the final frame of the expert from that state (privileged, simulator only)."""
+    env = ur5.UR5Sim(task, image_size=image_size, cameras=cameras)
+    out = []
+    for s in range(first_seed, first_seed + count):
+        if goals:
+            out += rollout.resets_from([ur5.record_episode(env, ur5.expert_policy(env), seed=s)])
+        else:
+            obs = env.reset(s)
+            out.append(rollout.Reset(obs.images, env.instruction, obs.images, np.append(obs.tcp, obs.gripper), s))
+    return out
+
+
+# ------------------------------------------------------------------------------------ world-model fidelity
+
+
+def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: int = 64, changed: float = 8.0) -> dict:
+    """PSNR of the world model's predicted frames on held-out clips, against copying the last frame:
+    over all pixels, and over the pixels the clip changes (any channel by more than ``changed``
+    levels from the last observed frame), where the static background cannot hide the difference."""
+    se = dict(model=0.0, copy=0.0, model_changed=0.0, copy_changed=0.0)
+    n = n_changed = 0
+    with torch.no_grad():
+        for s in range(0, len(data), batch):
+            b = data.wm_batch(np.arange(s, min(s + batch, len(data))), model.config)
+            pred = model.predict(b["images"], b["poses_history"], b["poses_future"]).cpu()
+            copy = b["images"][:, -1:]
+            moving = ((b["target"] - copy).abs() > changed).any(-3, keepdim=True).expand_as(b["target"])
+            for name, guess in (("model", pred), ("copy", copy)):
+                err = (guess - b["target"]).pow(2)
+                se[name] += err.sum().item()
+                se[f"{name}_changed"] += err[moving].sum().item()
+            n += b["target"].numel()
+            n_changed += int(moving.sum())
+
+    def to_psnr(e, count):
+        return None if count == 0 else math.inf if e == 0 else 10 * math.log10(255.0**2 * count / e)
+
+    return {"psnr_model": to_psnr(se["model"], n), "psnr_copy_last": to_psnr(se["copy"], n),
+            "psnr_model_changed": to_psnr(se["model_changed"], n_changed),
+            "psnr_copy_last_changed": to_psnr(se["copy_changed"], n_changed),
+            "changed_fraction": n_changed / n, "clips": len(data)}
+
+
+def fidelity(run: str) -> dict:
+    """The world model of a run on the clips of its held-out play episodes (``fidelity.json``)."""
+    cfg, wm, _ = load_run(run)
+    play_val = train.split(ur5.load_episodes(os.path.join(run, "play.npz")))[1]
+    res = psnr_table(wm, train.Chunks(play_val, cfg.wam_config(), wm.config))
+    db = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731  (None: no pixel changed)
+    print(f"world model PSNR on {res['clips']} held-out play clips {db(res['psnr_model'])} dB vs copy-last-frame "
+          f"{db(res['psnr_copy_last'])} dB; on the {res['changed_fraction']:.1%} of pixels that change "
+          f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB")
+    train.write_json(os.path.join(run, "fidelity.json"), res)
+    return res
+
+
+# ------------------------------------------------------------------------------------ gap pictures
+
+
+def _frames(video: torch.Tensor) -> list:
+    """Float video [T, V, 3, H, W] to a list of uint8 frames [V, H, W, 3]."""
+    return list(video.round().clamp(0, 255).to(torch.uint8).permute(0, 1, 3, 4, 2).cpu().numpy())
+
+
+def strip(rows: list, labels: list, scale: int = 2):
+    """One PNG-ready image: each row a list of frames uint8 [V, H, W, 3] (views side by side)."""
+    from PIL import Image, ImageDraw
+
+    cells = [[np.concatenate(list(f), 1) for f in row] for row in rows]
+    h = max(c.shape[0] for r in cells for c in r)
+    cells = [[np.asarray(Image.fromarray(c).resize((c.shape[1] * h // c.shape[0], h))) for c in r] for r in cells]
+    pad = lambda c: np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=255)  # noqa: E731
+    grid = np.concatenate([np.concatenate([pad(c) for c in r], 1) for r in cells], 0)
+    img = Image.fromarray(grid).resize((grid.shape[1] * scale, grid.shape[0] * scale), Image.NEAREST)
+    canvas = Image.new("RGB", (img.width + 110, img.height), "white")
+    canvas.paste(img, (110, 0))
+    draw = ImageDraw.Draw(canvas)
+    for i, label in enumerate(labels):
+        draw.text((4, (i + 0.45) * img.height / len(labels)), label, fill="black")
+    return canvas
+
+
+@torch.no_grad()
+def gap(run: str, policy: str = "sft.pt", episodes: int = 2) -> list:
+    """The paper's Fig. `fig:intro-gap` in the simulator: for each executed chunk of the first
+    ``episodes`` held-out episodes, the WAM's imagined frames V^C, the world model's consequence
+    V^W of the same actions from the same real observation, and what the simulator did, at the
+    WAM's frame times (``pictures/<policy>_ep<e>_chunk<k>.png``). Returns the paths."""
+    cfg, wm, _ = load_run(run)
+    wam = train.load_model(os.path.join(run, policy), WorldActionModel, cfg.device).eval()
+    out, tag, paths = os.path.join(run, "pictures"), os.path.splitext(policy)[0], []
+    os.makedirs(out, exist_ok=True)
+    env = ur5.UR5Sim(cfg.task, image_size=cfg.image_size, cameras=cfg.views, control_hz=wam.config.control_hz)
+    g, times, hz = torch.Generator().manual_seed(cfg.seed), wam.video_times(), wam.config.control_hz
+    w_idx = [round(t / hz * wm.config.frame_hz) - 1 for t in times]
+    for ep in range(episodes):
+        obs = env.reset(cfg.eval_first_seed + ep)
+        hist = rollout.WorldModelHistory(wm, obs.images[None], np.append(obs.tcp, obs.gripper)[None], hz)
+        for k in range(env.max_chunks):
+            _, video_c, actions = wam.sample(obs.images[None], env.instruction, generator=g,
+                                             num_steps=cfg.unipc_steps, shift=cfg.shift)
+            video_w, future = hist.predict(actions)
+            frames = []
+            for row in actions[0].cpu().double().numpy():
+                obs = env.step(row[None])
+                frames.append(obs.images)
+                if env.success():
+                    break
+            paths.append(os.path.join(out, f"{tag}_ep{ep}_chunk{k}.png"))
+            strip([_frames(video_c[0, 1:]), _frames(video_w[0, w_idx]), [frames[min(t, len(frames)) - 1] for t in times]],
+                  ["imagined V^C", "world model V^W", "simulator"]).save(paths[-1])
+            hist.advance(rollout.as_video(np.stack(frames)).transpose(0, 1), future)
+            if env.success():
+                break
+    print("\n".join(paths))
+    return paths
+
+
+# ------------------------------------------------------------------------------------ Q1
+
+
+@torch.no_grad()
+def paired_rollout(wam, world_model, resets: list, group_size: int, num_chunks: int, *, generator=None,
+                   num_steps: int, shift: float):
+    """Q1's pair from each reset (the paper's Sec. "Model-Space Video-Consequence Gap"): the WAM's
+    video stream recursively conditioned on its own predictions, and the world model's
+    consequences of the same action chunks from the same initial observation. Returns the two
+    final frames ``[M, V, 3, S, S]`` and the actions ``[M, N, H_a, 7]`` (M = B * G)."""
+    G = group_size
+    instructions = [r.instruction for r in resets for _ in range(G)]
+    history = rollout.WorldModelHistory(world_model, np.repeat(np.stack([r.images for r in resets]), G, 0),
+                                        np.repeat(np.stack([r.pose for r in resets]), G, 0), wam.config.control_hz)
+    obs, actions = rollout.ext_obs(history.frames), []
+    for _ in range(num_chunks):
+        video_c, a = wam.decode(wam.sample_latent(wam.condition(obs, instructions), generator, num_steps, shift))
+        video_w, future = history.predict(a)
+        history.advance(video_w, future)
+        obs = rollout.ext_obs(video_c)  # the imagination fed back: this measures the WAM's own belief
+        actions.append(a)
+    return world_model.resize(video_c[:, -1]), video_w[:, -1], torch.stack(actions, 1)
+
+
+def q1(run: str, inits: int = 20, per_init: int = 5, chunks: int = 5, seed: int = 0) -> dict:
+    """Q1, Fig. fig:sft_gap: at every SFT snapshot of ``run``, the classifier's success on the
+    imagined and on the world-model terminal frames of paired rollouts from held-out states, plus
+    the simulator's verdict on executing the same actions."""
+    cfg, wm, _ = load_run(run)
+    clf, clf_acc = classifier(run)
+    snaps = sorted((int(f[len("sft_step"):-3]), f) for f in os.listdir(run) if f.startswith("sft_step") and f.endswith(".pt"))
+    if not snaps:
+        raise ValueError(f"{run} holds no SFT snapshots sft_step<k>.pt (train with --snapshot-every > 0)")
+    resets = held_out_resets(cfg.task, inits, cfg.eval_first_seed + 500_000, cfg.image_size, cfg.views, goals=False)
+    rows = []
+    for step, name in snaps:
+        wam = train.load_model(os.path.join(run, name), WorldActionModel, cfg.device).eval()
+        img, con, acts = paired_rollout(wam, wm, resets, per_init, chunks, generator=torch.Generator().manual_seed(seed),
+                                        num_steps=cfg.unipc_steps, shift=cfg.shift)
+        texts = [r.instruction for r in resets for _ in range(per_init)]
+        truth = sim_outcomes(cfg.task, resets, acts.reshape(inits, per_init, *acts.shape[1:]), cfg.image_size)
+        rows.append({"step": step, "imagined": (clf.prob(img, texts) > 0.5).float().mean().item(),
+                     "consequence": (clf.prob(con, texts) > 0.5).float().mean().item(),
+                     "simulator": float(truth.mean()), "rollouts": inits * per_init})
+        print(f"[q1] step {step:5d}: imagined {rows[-1]['imagined']:.2f}  world model {rows[-1]['consequence']:.2f}  "
+              f"simulator {rows[-1]['simulator']:.2f}", flush=True)
+    steps = [r["step"] for r in rows]
+    save_row([figure({k: (steps, [r[k] for r in rows]) for k in ("imagined", "consequence", "simulator")},
+                     f"Q1 {cfg.task}: success during SFT ({inits} x {per_init} paired rollouts)", "SFT step",
+                     "success")], os.path.join(run, "q1.png"))
+    train.write_json(os.path.join(run, "q1.json"), {"rows": rows, "classifier": clf_acc})
+    return {"rows": rows}
+
+
+# ------------------------------------------------------------------------------------ Q2
+
+
+def q2(cfg: train.Config, seeds: list, out: str) -> dict:
+    """Q2, Tables I and II: SFT and RL success on held-out states for several training seeds (runs
+    after the first share its demonstrations, play data and world model, as a pretrained world
+    model is shared), and the action-only flow policy trained on the same demonstrations."""
+    results, first = {}, os.path.join(out, f"seed{seeds[0]}")
+    for s in seeds:
+        results[s] = train.run(replace(cfg, seed=s, out=os.path.join(out, f"seed{s}")), resume=True,
+                               init_from=first if s != seeds[0] else None)["eval"]
+    base = train.Config(**json.load(open(os.path.join(first, "config.json"))))
+    base_path = os.path.join(first, "action_only.pt")
+    if not os.path.exists(base_path):
+        demos = ur5.load_episodes(os.path.join(first, "demos.npz"))
+        train.train_wam(base, *train.split(demos), train.Log(first), video=False)
+    baseline = train.evaluate(train.load_model(base_path, WorldActionModel, base.device), cfg.task, base.eval_episodes,
+                              base.eval_first_seed, seed=base.seed, unipc_steps=base.unipc_steps, shift=base.shift)
+    pooled = {}
+    for name in ("sft", "rl"):
+        k, n = sum(results[s][name]["successes"] for s in seeds), sum(results[s][name]["episodes"] for s in seeds)
+        pooled[name] = {"success_rate": k / n, "successes": k, "episodes": n, "ci95": train.wilson(k, n),
+                        "seed_mean": float(np.mean([results[s][name]["success_rate"] for s in seeds])),
+                        "seed_std": float(np.std([results[s][name]["success_rate"] for s in seeds]))}
+    summary = {"task": cfg.task, "seeds": seeds, "per_seed": results, "pooled": pooled, "action_only": baseline}
+    train.write_json(os.path.join(out, "q2.json"), summary)
+    print(train.table({**{f"{n} s{s}": results[s][n] for s in seeds for n in ("sft", "rl")}, "act-only": baseline}))
+    return summary
+
+
+# ------------------------------------------------------------------------------------ Q3
+
+
+def q3(run: str, rewards=("traj", "goal")) -> dict:
+    """Q3, Fig. fig:reward_ablation: RL from the same SFT model, world model, sampler, FPO and
+    budget as ``run`` (whose own RL used ``run``'s reward), varying only the reward composition.
+    Every run's curves include the classifier's model-space success."""
+    cfg, wm, train_eps = load_run(run)
+    clf, _ = classifier(run)
+
+    def on_rollout(roll, resets):
+        return {"model_success": model_success(clf, roll, resets).mean().item()}
+
+    curves, finals = {}, {}
+    for r in (cfg.reward, *rewards):
+        sub = replace(cfg, reward=r, out=os.path.join(run, f"q3_{r}"))
+        os.makedirs(sub.out, exist_ok=True)
+        wam = train.rl_stage(sub, train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device), wm,
+                             rollout.resets_from(train_eps), train.Log(sub.out), resume=True, on_rollout=on_rollout)
+        last = {row["iteration"]: row for row in read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
+        curves[r] = [last[k] for k in sorted(last)]  # a resumed run may repeat an iteration
+        finals[r] = train.evaluate(wam, cfg.task, cfg.eval_episodes, cfg.eval_first_seed, seed=cfg.seed,
+                                   unipc_steps=cfg.unipc_steps, shift=cfg.shift)
+    panels = [figure({k: ([row["iteration"] for row in rows], [row[key] for row in rows]) for k, rows in curves.items()},
+                     title, "FPO iteration", key) for key, title in (("r_traj", "trajectory reward"), ("r_goal", "goal reward"),
+                                                                    ("reward", "combined reward"),
+                                                                    ("model_success", "model-space success"))]
+    save_row(panels, os.path.join(run, "q3.png"))
+    out = {"curves": curves, "sim_success": finals}
+    train.write_json(os.path.join(run, "q3.json"), out)
+    print(train.table(finals))
+    return out
+
+
+# ------------------------------------------------------------------------------------ Q4
+
+
+def q4(run: str, groups: int = 8, group_size: int = 16, policy: str = "rl.pt") -> dict:
+    """Q4, Figs. fig:reward and fig:reward-point: each rollout's combined reward against the
+    classifier's success probability of its predicted final frame, on training and held-out
+    reset states, and (what the paper could not measure) against the simulator's verdict on
+    executing the same actions. AUROC of the reward for predicting either label."""
+    cfg, wm, train_eps = load_run(run)
+    clf, _ = classifier(run)
+    wam = train.load_model(os.path.join(run, policy), WorldActionModel, cfg.device).eval()
+    rng = np.random.default_rng(cfg.seed)
+    splits = {"train": [rollout.resets_from(train_eps)[i] for i in rng.choice(len(train_eps), groups, replace=False)],
+              "eval": held_out_resets(cfg.task, groups, cfg.eval_first_seed + 700_000, cfg.image_size, cfg.views)}
+    lam_traj, lam_goal = cfg.lambdas
+    out, panels = {}, []
+    for name, resets in splits.items():
+        roll = rollout.cross_model_rollout(wam, wm, resets, group_size, cfg.chunks, generator=torch.Generator().manual_seed(1),
+                                           num_steps=cfg.unipc_steps, shift=cfg.shift, lam_traj=lam_traj, lam_goal=lam_goal)
+        score = roll.rewards.sum(-1).flatten().cpu().numpy()
+        prob = model_success(clf, roll, resets).flatten().numpy()
+        truth = sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size).flatten()
+        out[name] = {"reward": score.tolist(), "p_success": prob.tolist(), "sim_success": truth.tolist(),
+                     "auroc_reward_vs_classifier": auroc(score, prob > 0.5), "auroc_reward_vs_sim": auroc(score, truth),
+                     "auroc_classifier_vs_sim": auroc(prob, truth), "classifier_success": float((prob > 0.5).mean()),
+                     "sim_success_rate": float(truth.mean())}
+        print(f"[q4] {name}: AUROC reward->classifier {out[name]['auroc_reward_vs_classifier']:.3f}, reward->simulator "
+              f"{out[name]['auroc_reward_vs_sim']:.3f}, classifier->simulator {out[name]['auroc_classifier_vs_sim']:.3f}"
+              f"  (classifier success {out[name]['classifier_success']:.2f}, simulator {out[name]['sim_success_rate']:.2f})",
+              flush=True)
+        ok = prob > 0.5
+        panels.append(figure({"predicted success": (prob[ok], score[ok]), "predicted failure": (prob[~ok], score[~ok])},
+                             f"{name}: reward vs classifier", "P(success)", "reward", kind="scatter"))
+        panels.append(figure({"simulator success": (score[truth], None), "simulator failure": (score[~truth], None)},
+                             f"{name}: reward by true outcome", "reward", "fraction", kind="hist"))
+    tr_score, tr_ok = np.array(out["train"]["reward"]), np.array(out["train"]["p_success"]) > 0.5
+    save_row(panels[0::2] + [figure({"success": (tr_score[tr_ok], None), "failure": (tr_score[~tr_ok], None)},
+                                     "train: reward by predicted outcome", "reward", "fraction", kind="hist")],
+             os.path.join(run, "q4_model.png"))
+    save_row(panels[1::2], os.path.join(run, "q4_sim.png"))
+    train.write_json(os.path.join(run, "q4.json"), out)
+    return out
+
+
+# ------------------------------------------------------------------------------------ figures (Pillow only)
+
+COLORS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189)]
+
+
+def _ticks(lo: float, hi: float, count: int = 5) -> list:
+    """(value, label) of round ticks (1, 2 or 5 times a power of ten apart) inside [lo, hi]."""
+    raw = (hi - lo) / count
+    mag = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * mag for m in (1, 2, 5, 10) if m * mag >= raw)
+    first = math.ceil(lo / step - 1e-9)
+    return [(k * step, f"{k * step:.6g}") for k in range(first, math.floor(hi / step + 1e-9) + 1)]
+
+
+def figure(series: dict, title: str, xlabel: str, ylabel: str, kind: str = "line", size=(440, 300)):
+    """A small chart as a Pillow image: ``series`` maps a label to (xs, ys); ``kind`` is "line",
+    "scatter" or "hist" (then ys are ignored and xs are the values, 12 bins shared by all)."""
+    from PIL import Image, ImageDraw
+
+    W, H = size
+    L, R, T, Bm = 62, 12, 26, 40
+    img = Image.new("RGB", size, "white")
+    d = ImageDraw.Draw(img)
+    if kind == "hist":
+        allv = np.concatenate([np.asarray(x, float) for x, _ in series.values()]) if series else np.zeros(1)
+        edges = np.linspace(allv.min(), allv.max() + 1e-9, 13)
+        series = {k: (edges[:-1] + np.diff(edges) / 2, np.histogram(np.asarray(x, float), edges)[0] / max(1, len(x)))
+                  for k, (x, _) in series.items()}
+    xs = np.concatenate([np.asarray(x, float) for x, _ in series.values()]) if series else np.zeros(1)
+    ys = np.concatenate([np.asarray(y, float) for _, y in series.values()]) if series else np.zeros(1)
+    ok = np.isfinite(xs) & np.isfinite(ys)
+    x0, x1 = (xs[ok].min(), xs[ok].max()) if ok.any() else (0.0, 1.0)
+    y0, y1 = (min(ys[ok].min(), 0.0) if kind == "hist" else ys[ok].min(), ys[ok].max()) if ok.any() else (0.0, 1.0)
+    x1, y1 = (x1 if x1 > x0 else x0 + 1), (y1 if y1 > y0 else y0 + 1)
+    px = lambda v: L + (v - x0) / (x1 - x0) * (W - L - R)  # noqa: E731
+    py = lambda v: H - Bm - (v - y0) / (y1 - y0) * (H - T - Bm)  # noqa: E731
+    d.rectangle([L, T, W - R, H - Bm], outline="black")
+    for fx, label in _ticks(x0, x1):
+        d.line([px(fx), H - Bm, px(fx), H - Bm + 3], fill="black")
+        d.text((px(fx) - 10, H - Bm + 5), label, fill="black")
+    for fy, label in _ticks(y0, y1):
+        d.line([L - 3, py(fy), L, py(fy)], fill="black")
+        d.text((4, py(fy) - 6), label, fill="black")
+    d.text((L, 6), title, fill="black")
+    d.text(((W + L) / 2 - 3 * len(xlabel), H - 16), xlabel, fill="black")
+    d.text((4, T - 14), ylabel, fill="black")
+    for n, (label, (x, y)) in enumerate(series.items()):
+        col = COLORS[n % len(COLORS)]
+        pts = [(px(a), py(b)) for a, b in zip(np.asarray(x, float), np.asarray(y, float)) if np.isfinite(a) and np.isfinite(b)]
+        if kind == "line" and len(pts) > 1:
+            d.line(pts, fill=col, width=2)
+        for p in pts if kind != "hist" else []:
+            d.ellipse([p[0] - 2.5, p[1] - 2.5, p[0] + 2.5, p[1] + 2.5], fill=col)
+        if kind == "hist":
+            bin_px = (W - L - R) / 12 * (edges[-1] - edges[0]) / (x1 - x0)
+            step = bin_px / max(1, len(series))
+            for p in pts:
+                d.rectangle([p[0] - bin_px / 2 + n * step, p[1], p[0] - bin_px / 2 + (n + 1) * step, py(0)], fill=col)
+        d.text((L + 6, T + 4 + 12 * n), label, fill=col)
+    return img
+
+
+def save_row(images: list, path: str) -> None:
+    """Figures side by side in one PNG."""
+    from PIL import Image
+
+    row = Image.new("RGB", (sum(i.width for i in images), max(i.height for i in images)), "white")
+    x = 0
+    for im in images:
+        row.paste(im, (x, 0))
+        x += im.width
+    ur5.atomic_write(path, lambda f: row.save(f, format="PNG"))
+
+
+# ------------------------------------------------------------------------------------ the benchmark
+
+
+def _timed(fn, repeat: int = 1) -> float:
+    fn()  # warm-up
+    start = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - start) / repeat
+
+
+def matmul_peak(n: int = 2048) -> float:
+    """The machine's float32 matmul rate in GFLOP/s (the roofline the models are held against)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n**3 / _timed(lambda: a @ b, 10) / 1e9
+
+
+def bench(run: str | None = None, cfg: train.Config | None = None) -> dict:
+    """Speed claims measured side by side in one process (see the README's Results): batched vs
+    per-member rollouts, the FPO update with the trunk cached vs recomputed, UniPC vs Euler on a
+    learned WAM (with ``run``: a run directory holding sft.pt, world_model.pt and demos.npz),
+    simulator frames/s with fast vs default visual settings, SFT throughput against matmul peak.
+    ``cfg`` gives the model sizes (default: the full run's)."""
+    cfg = (cfg or train.Config()).resolved()
+    torch.manual_seed(0)
+    if run:
+        wam = train.load_model(os.path.join(run, "sft.pt"), WorldActionModel)
+        wm = train.load_model(os.path.join(run, "world_model.pt"), ActionConditionedWorldModel).freeze()
+        demos = ur5.load_episodes(os.path.join(run, "demos.npz"))[:8]
+    else:
+        wam, wm = WorldActionModel(cfg.wam_config()), ActionConditionedWorldModel(cfg.wm_config()).freeze()
+        demos = ur5.collect(cfg.task, 8, train.DEMO_SEED, "expert", cfg.image_size, cfg.views, log=lambda *a: None)
+        wam.set_action_stats(np.concatenate([e["actions"] for e in demos]))
+    wam.eval()
+    resets, out = rollout.resets_from(demos), {}
+    B, G, N = 2, 8, 2
+    kw = dict(num_steps=cfg.unipc_steps, shift=cfg.shift)
+    t_batched = _timed(lambda: rollout.cross_model_rollout(wam, wm, resets[:B], G, N, generator=torch.Generator(), **kw))
+    t_loop = _timed(lambda: [rollout.cross_model_rollout(wam, wm, [r], 1, N, generator=torch.Generator(), **kw)
+                             for r in resets[:B] for _ in range(G)])
+    out["rollout_chunks_per_s"] = {"batched": B * G * N / t_batched, "per_member_loop": B * G * N / t_loop,
+                                   "ratio": t_loop / t_batched}
+    roll = rollout.cross_model_rollout(wam, wm, resets[:B], G, N, generator=torch.Generator().manual_seed(0), **kw)
+    adv = reward.group_advantages(reward.suffix_returns(roll.rewards, cfg.gamma)).reshape(-1)
+    wam.freeze_video()
+    head = {k: v.clone() for k, v in wam.head.state_dict().items()}
+    seconds = {}
+    for reuse in (True, False):
+        wam.head.load_state_dict(head)
+        opt = torch.optim.AdamW(wam.action_parameters(), lr=cfg.rl_lr)
+        seconds[reuse] = _timed(lambda: train.fpo_update(
+            wam, roll, adv, opt, epochs=cfg.epochs, minibatch=16, clip_eps=cfg.clip_eps, max_grad_norm=cfg.max_grad_norm,
+            max_log_ratio=cfg.max_log_ratio, generator=torch.Generator().manual_seed(0), reuse_trunk=reuse))
+    wam.head.load_state_dict(head)
+    out["fpo_update_s"] = {"trunk_reused": seconds[True], "recomputed": seconds[False],
+                           "ratio": seconds[False] / seconds[True], "chunks": B * G * N, "epochs": cfg.epochs}
+    if run:
+        cond = wam.condition(np.stack([r.images for r in resets]), [r.instruction for r in resets])
+        noise = torch.randn(len(resets), wam.dim, generator=torch.Generator().manual_seed(1))
+        frozen, value = ~wam.mask, torch.zeros(len(resets), wam.dim)
+        value[:, : wam.n_cond] = cond.latent
+        vel = lambda z, t: wam.velocity(z, t, cond)  # noqa: E731
+        with torch.no_grad():
+            ref = unipc.unipc_sample(vel, noise, unipc.time_grid(200, cfg.shift), frozen_mask=frozen, frozen_value=value)
+            err = lambda z: (z - ref)[:, wam.mask].pow(2).mean().sqrt().item()  # noqa: E731
+            out["sampler_rms_error"] = {str(n): {
+                "euler": err(unipc.euler_sample(vel, noise, unipc.time_grid(n, cfg.shift), frozen_mask=frozen,
+                                                frozen_value=value)),
+                "unipc2": err(unipc.unipc_sample(vel, noise, unipc.time_grid(n, cfg.shift), frozen_mask=frozen,
+                                                 frozen_value=value))} for n in (5, 10, 20)}
+    (fr, fs), (dr, ds) = ur5.sim_speed(cfg.task).values()
+    out["sim_frames_per_s_per_view"] = {"fast": 1 / fs, "default": 1 / ds, "ratio": ds / fs,
+                                        "render_only_fast": 1 / fr, "render_only_default": 1 / dr}
+    model = WorldActionModel(cfg.wam_config())
+    model.set_action_stats(np.concatenate([e["actions"] for e in demos]))
+    data = train.Chunks(demos, model.config, cfg.wm_config())
+    batch = data.wam_batch(np.arange(cfg.sft_batch) % len(data), model.video_times())
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+
+    def sft_step():
+        loss = model.sft_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        sft_step()
+    step_s, peak = _timed(sft_step, 5), matmul_peak()
+    gflops = counter.get_total_flops() / step_s / 1e9
+    out["sft"] = {"samples_per_s": cfg.sft_batch / step_s, "step_s": step_s, "gflop_per_s": gflops,
+                  "matmul_peak_gflop_per_s": peak, "fraction_of_peak": gflops / peak}
+    return out
+
+
+def print_bench(res: dict) -> None:
+    r, f, s, t = res["rollout_chunks_per_s"], res["fpo_update_s"], res["sim_frames_per_s_per_view"], res["sft"]
+    print(f"rollout (B*G = 16 members, 2 chunks): batched {r['batched']:.1f} chunks/s, per-member loop "
+          f"{r['per_member_loop']:.1f} chunks/s, x{r['ratio']:.1f}")
+    print(f"FPO update ({f['chunks']} chunks, {f['epochs']} epochs): trunk reused {f['trunk_reused']:.2f} s, "
+          f"recomputed {f['recomputed']:.2f} s, x{f['ratio']:.1f}")
+    for n, e in res.get("sampler_rms_error", {}).items():
+        print(f"sampler at {n:>2s} NFE (RMS vs 200-step UniPC, learned WAM): Euler {e['euler']:.4f}, UniPC-2 {e['unipc2']:.4f}")
+    print(f"simulator control step + 2 views at 64x64: fast {s['fast']:.0f}/s, MuJoCo default {s['default']:.0f}/s, "
+          f"x{s['ratio']:.0f} (render only: {s['render_only_fast']:.0f} vs {s['render_only_default']:.0f} frames/s)")
+    print(f"SFT: {t['samples_per_s']:.0f} samples/s, {t['gflop_per_s']:.1f} GFLOP/s = {t['fraction_of_peak']:.1%} of "
+          f"the measured matmul peak {t['matmul_peak_gflop_per_s']:.0f} GFLOP/s")
+
+
+# ------------------------------------------------------------------------------------ the CLI
+
+COMMANDS = {
+    "q1": "Q1: imagined vs world-model success at the SFT snapshots of a run (q1.json, q1.png)",
+    "q2": "Q2: the full pipeline for several training seeds sharing data and world model, plus the action-only "
+          "baseline (q2.json)",
+    "q3": "Q3: RL with the trajectory-only and goal-only rewards from a run's SFT model (q3.json, q3.png)",
+    "q4": "Q4: reward vs predicted and true success of rollouts of a run's RL policy (q4.json, q4_*.png)",
+    "fidelity": "the world model's PSNR on held-out clips against copying the last frame (fidelity.json)",
+    "gap": "imagined / world-model / simulator strips of held-out episodes (pictures/*.png)",
+    "bench": "speed measured side by side in one run (bench.json)",
+}
+
+
+def _positive(name):
+    def parse(text):
+        value = int(text)
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {value}")
+        return value
+
+    return parse
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    top = argparse.ArgumentParser(prog="experiments.py", description="The experiments of the Results section; "
+                                  "each reads a finished run directory of 'python train.py'.",
+                                  epilog="\n".join(f"  {k:9s} {v}" for k, v in COMMANDS.items()),
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    top.add_argument("command", choices=list(COMMANDS), help="the experiment (each has its own --help)")
+    if not argv or argv[0] not in COMMANDS:
+        top.parse_args(argv[:1])
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "q2":
+        p = train.config_parser("experiments.py q2", COMMANDS[cmd] + ". Takes every flag of train.py.")
+        p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default 0 1 2)")
+        a = p.parse_args(rest)
+        try:
+            cfg = train.config_from(a).resolved()
+        except ValueError as err:
+            p.error(str(err))
+        out = a.out or os.path.join("runs", f"q2_{cfg.task}")
+        return q2(replace(cfg, out=out), a.seeds, out)
+    p = argparse.ArgumentParser(prog=f"experiments.py {cmd}", description=COMMANDS[cmd])
+    p.add_argument("--run", required=cmd != "bench", default=None, help="a finished run directory of 'python train.py'"
+                   + (" (default: untrained models, no sampler row)" if cmd == "bench" else ""))
+    if cmd == "q1":
+        p.add_argument("--inits", type=_positive("--inits"), default=20, help="held-out initial states (default 20)")
+        p.add_argument("--per-init", type=_positive("--per-init"), default=5, help="paired rollouts per state (default 5)")
+        p.add_argument("--chunks", type=_positive("--chunks"), default=5, help="chunks per rollout (default 5)")
+    if cmd == "q4":
+        p.add_argument("--groups", type=_positive("--groups"), default=8, help="reset states per split (default 8)")
+        p.add_argument("--group-size", type=_positive("--group-size"), default=16, help="rollouts per state (default 16)")
+    if cmd == "gap":
+        p.add_argument("--policy", default="sft.pt", help="checkpoint in the run directory (default sft.pt)")
+        p.add_argument("--episodes", type=_positive("--episodes"), default=2, help="held-out episodes (default 2)")
+    if cmd == "bench":
+        p.add_argument("--out", default=None, help="JSON file (default RUN/bench.json, runs/bench.json without --run)")
+    a = p.parse_args(rest)
+    if a.run is not None and not os.path.isfile(os.path.join(a.run, "config.json")):
+        p.error(f"--run {a.run!r}: not a run directory (no config.json)")
+    if cmd == "bench":
+        res = bench(a.run)
+        print_bench(res)
+        path = a.out or os.path.join(a.run or "runs", "bench.json")
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        train.write_json(path, res)
+        return res
+    if cmd == "q1":
+        return q1(a.run, a.inits, a.per_init, a.chunks)
+    if cmd == "q4":
+        return q4(a.run, a.groups, a.group_size)
+    if cmd == "gap":
+        return gap(a.run, a.policy, a.episodes)
+    return {"q3": q3, "fidelity": fidelity}[cmd](a.run)
+
+
+if __name__ == "__main__":
+    main()

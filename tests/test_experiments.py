@@ -1,0 +1,107 @@
+"""The experiments (experiments.py): Q1-Q4, world-model fidelity, gap pictures, the benchmark, figures."""
+import json
+import os
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import experiments
+import train
+from test_train import MICRO, fake_episode
+from wam import WAMConfig
+from world_model import ActionConditionedWorldModel, WMConfig
+
+
+def test_psnr_table_against_the_copy_baseline():
+    eps = [fake_episode(12, s) for s in range(2)]
+    for ep in eps:
+        ep["images"] = ep["images"] * 20  # every frame differs from the last by 20 levels: all pixels change
+    wm = ActionConditionedWorldModel(train.Config(latent_size=16).wm_config())  # zero-initialised: copies the frame
+    res = experiments.psnr_table(wm, train.Chunks(eps, WAMConfig(), WMConfig(image_size=16)))
+    assert res["changed_fraction"] == 1.0
+    assert res["psnr_model"] == pytest.approx(res["psnr_copy_last"]) == pytest.approx(res["psnr_model_changed"])
+    for ep in eps:
+        ep["images"] = np.full_like(ep["images"], 7)
+    res = experiments.psnr_table(wm, train.Chunks(eps, WAMConfig(), WMConfig(image_size=16)))
+    assert res["psnr_copy_last"] == float("inf") and res["psnr_model"] > 100  # float rounding of the [-1, 1] scale
+    assert res["changed_fraction"] == 0 and res["psnr_model_changed"] is None
+
+
+@pytest.fixture(scope="module")
+def micro_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("micro")
+    train.run(replace(MICRO, out=str(out)))
+    return str(out)
+
+
+def test_q1_writes_its_curve(micro_run):
+    res = experiments.q1(micro_run, inits=2, per_init=1, chunks=1)
+    steps = [r["step"] for r in res["rows"]]
+    assert steps == [1, 2] and all(0 <= r[k] <= 1 for r in res["rows"] for k in ("imagined", "consequence", "simulator"))
+    saved = json.load(open(os.path.join(micro_run, "q1.json")))
+    assert saved["rows"] == res["rows"] and 0 <= saved["classifier"]["accuracy"] <= 1
+    assert os.path.getsize(os.path.join(micro_run, "q1.png")) > 0
+
+
+def test_q3_and_q4_write_their_files(micro_run):
+    res = experiments.q3(micro_run)
+    assert set(res["curves"]) == {"combined", "traj", "goal"}
+    assert all(len(rows) == MICRO.iterations and "model_success" in rows[0] for rows in res["curves"].values())
+    goal_only = res["curves"]["goal"]
+    assert all(r["r_traj"] != 0 for r in goal_only)  # logged, though that run's reward ignores it
+    assert os.path.exists(os.path.join(micro_run, "q3.png"))
+    q4 = experiments.q4(micro_run, groups=2, group_size=2)
+    for split_name in ("train", "eval"):
+        assert len(q4[split_name]["reward"]) == 4 and len(q4[split_name]["sim_success"]) == 4
+    for name in ("q4.json", "q4_model.png", "q4_sim.png"):
+        assert os.path.exists(os.path.join(micro_run, name))
+
+
+def test_fidelity_and_gap_pictures(micro_run):
+    res = experiments.fidelity(micro_run)
+    assert res["clips"] > 0 and res["psnr_model"] > 0
+    assert json.load(open(os.path.join(micro_run, "fidelity.json"))) == json.loads(json.dumps(res))
+    paths = experiments.gap(micro_run, "rl.pt", episodes=1)
+    assert paths and all(os.path.getsize(p) > 0 and os.path.basename(p).startswith("rl_ep0_chunk") for p in paths)
+
+
+def test_bench_reports_every_row(micro_run):
+    res = experiments.bench(micro_run, replace(MICRO, out=micro_run))
+    assert res["rollout_chunks_per_s"]["ratio"] > 0 and res["fpo_update_s"]["ratio"] > 0
+    assert set(res["sampler_rms_error"]) == {"5", "10", "20"}
+    assert res["sim_frames_per_s_per_view"]["ratio"] > 1 and 0 < res["sft"]["fraction_of_peak"] < 1
+
+
+def test_help_lists_the_experiments(capsys):
+    with pytest.raises(SystemExit):
+        experiments.main(["--help"])
+    text = capsys.readouterr().out
+    assert all(cmd in text for cmd in experiments.COMMANDS)
+    with pytest.raises(SystemExit):
+        experiments.main(["q1", "--run", "/nonexistent"])
+    assert "not a run directory" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        experiments.main(["q4", "--run", ".", "--groups", "0"])
+    assert "--groups must be >= 1" in capsys.readouterr().err
+
+
+def test_figure_ticks_are_round_and_inside_the_range():
+    assert experiments._ticks(1, 16) == [(5, "5"), (10, "10"), (15, "15")]
+    assert [label for _, label in experiments._ticks(6e-17, 0.94)] == ["0", "0.2", "0.4", "0.6", "0.8"]
+    assert [label for _, label in experiments._ticks(-10700, -5590)] == ["-10000", "-8000", "-6000"]
+
+
+def test_auroc_by_hand():
+    assert experiments.auroc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == 0.75
+    assert experiments.auroc([1, 1], [0, 1]) == 0.5 and np.isnan(experiments.auroc([1, 2], [1, 1]))
+
+
+def test_a_torn_metrics_line_is_completed_and_skipped(tmp_path, capsys):
+    log = train.Log(str(tmp_path))
+    log("rl", iteration=1)
+    with open(log.path, "a") as f:
+        f.write('{"stage": "rl", "itera')  # killed while appending
+    log("rl", iteration=2)
+    assert [r["iteration"] for r in experiments.read_metrics(log.path, "rl")] == [1, 2]
+    assert "skipped 1 torn line" in capsys.readouterr().err
