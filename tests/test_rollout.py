@@ -145,3 +145,42 @@ def test_reset_states_come_from_demonstrations():
     (r,) = rollout.resets_from([ep])
     assert isinstance(r, rollout.Reset) and np.array_equal(r.images, ep["images"][0])
     assert np.array_equal(r.goal, ep["images"][-1]) and np.allclose(r.pose[:6], ep["tcp"][0])
+
+
+def sim_resets(env, seeds):
+    out = []
+    for s in seeds:
+        obs = env.reset(s)
+        out.append(rollout.Reset(obs.images, env.instruction, obs.images, np.append(obs.tcp, obs.gripper), s))
+    return out
+
+
+def test_the_simulator_as_world_model_is_the_simulator():
+    wam, _ = models()
+    oracle = rollout.SimulatorWorldModel("laptop", 16, ("front", "wrist"), 32, wam.config.chunk, wam.config.control_hz)
+    env = ur5.UR5Sim("laptop", image_size=32, cameras=("front", "wrist"))
+    r = rollout.cross_model_rollout(wam, oracle, sim_resets(env, (3, 4)), 2, 2,
+                                    generator=torch.Generator().manual_seed(0), num_steps=2)
+    assert r.sim_success.shape == (2, 2) and r.sim_success.dtype == torch.bool
+    assert r.video_w.shape[3] == wam.config.chunk  # one frame per control step
+    # Member (1, 1), interleaved with three others on one simulator, is what a fresh simulator does.
+    env.reset(4)
+    frames = [env.step(row[None]).images for k in range(2) for row in r.actions[1, 1, k].double().numpy()]
+    want = oracle.resize(rollout.as_video(np.stack(frames))[:, 0]).round().to(torch.uint8)
+    assert torch.equal(r.video_w[1, 1].flatten(0, 1), want)
+    assert np.array_equal(r.observations[1, 1, 1], rollout.ext_obs(r.video_w[1, 1, 0].float()[None])[0])
+    with pytest.raises(ValueError, match="simulator seed"):
+        rollout.cross_model_rollout(wam, oracle, [replace(sim_resets(env, (3,))[0], seed=None)], 2, 1, num_steps=2)
+
+
+def test_the_simulator_as_world_model_reports_true_success():
+    oracle = rollout.SimulatorWorldModel("laptop", 16, ("front",), 32, 8, 10.0)
+    env = ur5.UR5Sim("laptop", image_size=32, cameras=("front",))
+    history = rollout.SimulatorHistory(oracle, sim_resets(env, (3,)), 2)
+    expert = torch.as_tensor(ur5.record_episode(env, ur5.expert_policy(env), seed=3)["actions"]).reshape(-1, 8, 7)
+    hold = torch.as_tensor(env.reset(3).joints)
+    for chunk in expert:  # member 0 follows the expert, member 1 holds still
+        still = torch.cat([hold, torch.zeros(1, dtype=hold.dtype)]).expand(8, 7)
+        video, _ = history.predict(torch.stack([chunk, still]))
+        history.advance(video, None)
+    assert history.success.tolist() == [True, False]

@@ -342,3 +342,10 @@ def test_nan_stops_rl_before_anything_is_saved(tmp_path):
     with pytest.raises(FloatingPointError, match="gradient norm nan"):
         train.rl_iteration(cfg, wam, wm, micro_resets(), opt, 0)
     assert all(torch.equal(a, b) for a, b in zip(head, wam.action_parameters()))
+
+
+def test_rl_with_the_simulator_as_world_model_logs_true_success(tmp_path):
+    train.run(replace(MICRO, out=str(tmp_path), world_model="sim"))
+    rows = [r for r in map(json.loads, open(tmp_path / "metrics.jsonl")) if r["stage"] == "rl"]
+    assert [r["iteration"] for r in rows] == [1, 2] and all(0 <= r["sim_success"] <= 1 for r in rows)
+    assert not (tmp_path / "world_model.pt").exists() and not (tmp_path / "play.npz").exists()
