@@ -21,7 +21,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 import torch
@@ -55,7 +55,6 @@ def read_metrics(path: str, stage: str | None = None) -> list:
     if torn:
         print(f"{path}: skipped {torn} torn line(s)", file=sys.stderr)
     return [r for r in rows if stage is None or r.get("stage") == stage]
-
 
 
 # ------------------------------------------------------------------------------------ the success classifier
@@ -188,14 +187,12 @@ def auroc(scores, labels) -> float:
 def held_out_resets(task: str, count: int, first_seed: int, image_size: int, cameras, goals: bool = True) -> list:
     """Reset states of UR5Sim seeds first_seed.. (never used for training); with ``goals`` the goal
     image is the final frame of the expert from that state (privileged, simulator only)."""
-    env = ur5.UR5Sim(task, image_size=image_size, cameras=cameras)
-    out = []
+    if goals:
+        return rollout.expert_resets(task, count, first_seed, image_size, cameras)
+    env, out = ur5.UR5Sim(task, image_size=image_size, cameras=cameras), []
     for s in range(first_seed, first_seed + count):
-        if goals:
-            out += rollout.resets_from([ur5.record_episode(env, ur5.expert_policy(env), seed=s)])
-        else:
-            obs = env.reset(s)
-            out.append(rollout.Reset(obs.images, env.instruction, obs.images, np.append(obs.tcp, obs.gripper), s))
+        obs = env.reset(s)
+        out.append(rollout.Reset(obs.images, env.instruction, obs.images, np.append(obs.tcp, obs.gripper), s))
     return out
 
 
@@ -362,31 +359,61 @@ def q1(run: str, inits: int = 20, per_init: int = 5, chunks: int = 5, seed: int 
 # ------------------------------------------------------------------------------------ Q2
 
 
-def q2(cfg: train.Config, seeds: list, out: str) -> dict:
-    """Q2, Tables I and II: SFT and RL success on held-out states for several training seeds (runs
+def pooled(per_seed: dict) -> dict:
+    """Success, 95% Wilson interval, and time / control steps over the successes (Tables I and II)
+    of per-trial outcomes ``{seed: [bool, ...]}`` with their control steps ``{seed: [int | None, ...]}``."""
+    wins = [o for seed in per_seed.values() for o in seed["outcomes"]]
+    steps = [s for seed in per_seed.values() for s in seed["control_steps"] if s is not None]
+    k, n = sum(wins), len(wins)
+    return {"success_rate": k / n, "successes": k, "episodes": n, "ci95": train.wilson(k, n),
+            "seed_rates": [float(np.mean(seed["outcomes"])) for seed in per_seed.values()],
+            "mean_control_steps": float(np.mean(steps)) if steps else None,
+            "median_control_steps": float(np.median(steps)) if steps else None}
+
+
+def q2(cfg: train.Config, seeds: list, out: str, results: str) -> dict:
+    """Q2, Tables I and II, three arms on the same held-out seeds: SFT, RL with the learned world
+    model, RL with the simulator as world model (the same RL settings), and the action-only flow
+    policy trained on the same demonstrations; one run directory per arm and training seed (runs
     after the first share its demonstrations, play data and world model, as a pretrained world
-    model is shared), and the action-only flow policy trained on the same demonstrations."""
-    results, first = {}, os.path.join(out, f"seed{seeds[0]}")
+    model is shared). Per-trial outcomes go to ``results`` (``results/q2_<task>.json``)."""
+    arms, first = {"sft": {}, "rl_learned": {}, "rl_sim": {}, "action_only": {}}, os.path.join(out, f"seed{seeds[0]}")
+    keep = ("outcomes", "control_steps")
     for s in seeds:
-        results[s] = train.run(replace(cfg, seed=s, out=os.path.join(out, f"seed{s}")), resume=True,
-                               init_from=first if s != seeds[0] else None)["eval"]
-    base = train.Config(**json.load(open(os.path.join(first, "config.json"))))
-    base_path = os.path.join(first, "action_only.pt")
-    if not os.path.exists(base_path):
-        demos = ur5.load_episodes(os.path.join(first, "demos.npz"))
-        train.train_wam(base, *train.split(demos), train.Log(first), video=False)
-    baseline = train.evaluate(train.load_model(base_path, WorldActionModel, base.device), cfg.task, base.eval_episodes,
-                              base.eval_first_seed, seed=base.seed, unipc_steps=base.unipc_steps, shift=base.shift)
-    pooled = {}
-    for name in ("sft", "rl"):
-        k, n = sum(results[s][name]["successes"] for s in seeds), sum(results[s][name]["episodes"] for s in seeds)
-        pooled[name] = {"success_rate": k / n, "successes": k, "episodes": n, "ci95": train.wilson(k, n),
-                        "seed_mean": float(np.mean([results[s][name]["success_rate"] for s in seeds])),
-                        "seed_std": float(np.std([results[s][name]["success_rate"] for s in seeds]))}
-    summary = {"task": cfg.task, "seeds": seeds, "per_seed": results, "pooled": pooled, "action_only": baseline}
-    train.write_json(os.path.join(out, "q2.json"), summary)
-    print(train.table({**{f"{n} s{s}": results[s][n] for s in seeds for n in ("sft", "rl")}, "act-only": baseline}))
+        learned = os.path.join(out, f"seed{s}")
+        res = train.run(replace(cfg, seed=s, out=learned, world_model="learned"), resume=True,
+                        init_from=first if s != seeds[0] else None)["eval"]
+        sim = train.run(replace(cfg, seed=s, out=learned + "_sim", world_model="sim"), resume=True, init_from=learned)
+        base = train.Config(**json.load(open(os.path.join(learned, "config.json"))))
+        if not os.path.exists(os.path.join(learned, "action_only.pt")):
+            train.train_wam(base, *train.split(ur5.load_episodes(os.path.join(learned, "demos.npz"))),
+                            train.Log(learned), video=False)
+        only = train.evaluate(train.load_model(os.path.join(learned, "action_only.pt"), WorldActionModel, base.device),
+                              cfg.task, base.eval_episodes, base.eval_first_seed, seed=s, unipc_steps=base.unipc_steps,
+                              shift=base.shift)
+        for arm, r in (("sft", res["sft"]), ("rl_learned", res["rl"]), ("rl_sim", sim["eval"]["rl"]), ("action_only", only)):
+            arms[arm][str(s)] = {k: r[k] for k in keep}
+    config = {k: v for k, v in asdict(cfg).items() if k not in ("out", "seed", "world_model")}
+    summary = {"task": cfg.task, "first_seed": cfg.eval_first_seed, "episodes": cfg.eval_episodes, "seeds": seeds,
+               "arms": {arm: {s: r["outcomes"] for s, r in per.items()} for arm, per in arms.items()},
+               "control_steps": {arm: {s: r["control_steps"] for s, r in per.items()} for arm, per in arms.items()},
+               "pooled": {arm: pooled(per) for arm, per in arms.items()}, "config": config}
+    os.makedirs(os.path.dirname(results) or ".", exist_ok=True)
+    train.write_json(results, summary)
+    print(q2_table(summary))
     return summary
+
+
+def q2_table(summary: dict) -> str:
+    """Tables I and II from a q2 summary: per arm, pooled success with its interval, per-seed rates,
+    and mean / median control steps (and seconds) over the successes."""
+    hz = 10.0  # the control rate of the simulator and of every model here (WAMConfig.control_hz)
+    lines = [f"{'arm':12s} {'success':>8s} {'95% CI':>13s} {'n':>9s}  {'per seed':22s} {'time mean/median (s)':>21s}"]
+    for arm, p in summary["pooled"].items():
+        ci, seeds = f"[{p['ci95'][0]:.2f}, {p['ci95'][1]:.2f}]", " ".join(f"{r:.1%}" for r in p["seed_rates"])
+        t = "-" if p["mean_control_steps"] is None else f"{p['mean_control_steps'] / hz:.1f} / {p['median_control_steps'] / hz:.1f}"
+        lines.append(f"{arm:12s} {p['success_rate']:8.1%} {ci:>13s} {p['successes']:4d}/{p['episodes']:<4d}  {seeds:22s} {t:>21s}")
+    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------ Q3
@@ -465,6 +492,79 @@ def q4(run: str, groups: int = 8, group_size: int = 16, policy: str = "rl.pt") -
     save_row(panels[1::2], os.path.join(run, "q4_sim.png"))
     train.write_json(os.path.join(run, "q4.json"), out)
     return out
+
+
+# ------------------------------------------------------------------------------------ does the reward know the truth?
+
+
+def _within_groups(score: np.ndarray, truth: np.ndarray):
+    """Mean AUROC of ``score [B, G]`` for ``truth [B, G]`` over the groups that hold both outcomes
+    (advantages are group-relative, so the ranking within a group is what RL sees), and their count."""
+    both = [b for b in range(len(truth)) if 0 < truth[b].sum() < truth.shape[1]]
+    return (float(np.mean([auroc(score[b], truth[b]) for b in both])) if both else float("nan")), len(both)
+
+
+def reward_truth(run: str, groups: int = 16, group_size: int = 16, chunks: int | None = None,
+                 policy: str = "sft.pt") -> dict:
+    """Before any RL: rollouts of a run's SFT policy from held-out states, with the simulator and
+    with the learned world model as W, and the AUROC of each term's return (the trajectory term,
+    the goal term, the combined reward of the run's lambdas) against true success. With the
+    simulator the truth is its ``success()`` during the rollout; with the learned model it is the
+    simulator executing the same actions open loop from the same state."""
+    cfg, wm, _ = load_run(run)
+    wam = train.load_model(os.path.join(run, policy), WorldActionModel, cfg.device).eval()
+    N = chunks or cfg.chunks
+    resets = held_out_resets(cfg.task, groups, cfg.eval_first_seed + 800_000, cfg.image_size, cfg.views)
+    oracle = rollout.SimulatorWorldModel(cfg.task, cfg.latent_size, cfg.views, cfg.image_size, wam.config.chunk,
+                                         wam.config.control_hz)
+    out = {"groups": groups, "group_size": group_size, "chunks": N, "policy": policy, "lam_traj": cfg.lam_traj,
+           "lam_goal": cfg.lam_goal, "gamma": cfg.gamma}
+    for name, world in (("sim", oracle), ("learned", wm)):
+        roll = rollout.cross_model_rollout(wam, world, resets, group_size, N, generator=torch.Generator().manual_seed(2),
+                                           num_steps=cfg.unipc_steps, shift=cfg.shift)
+        truth = (roll.sim_success.numpy() if roll.sim_success is not None
+                 else sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size))
+        both = reward.combined_reward(roll.r_traj, roll.r_goal, cfg.lam_traj, cfg.lam_goal)
+        returns = {"traj": reward.suffix_returns(roll.r_traj, cfg.gamma)[..., 0], "goal": roll.r_goal,
+                   "combined": reward.suffix_returns(both, cfg.gamma)[..., 0]}
+        res = {"success_rate": float(truth.mean()), "truth": truth.tolist()}
+        for term, ret in returns.items():
+            within, n = _within_groups(ret.cpu().numpy(), truth)
+            res[term] = {"return": ret.tolist(), "auroc_within_groups": within, "groups_with_both": n,
+                         "auroc_pooled": auroc(ret.cpu().numpy(), truth)}
+        out[name] = res
+        print(f"[reward] {name:7s} true success {res['success_rate']:.2f}; AUROC within groups (groups with both "
+              f"outcomes) traj {res['traj']['auroc_within_groups']:.3f}, goal {res['goal']['auroc_within_groups']:.3f}, "
+              f"combined {res['combined']['auroc_within_groups']:.3f} ({res['combined']['groups_with_both']}/{groups}); "
+              f"pooled traj {res['traj']['auroc_pooled']:.3f}, goal {res['goal']['auroc_pooled']:.3f}, "
+              f"combined {res['combined']['auroc_pooled']:.3f}", flush=True)
+    return out
+
+
+def gather(runs: list, out: str) -> dict:
+    """One table of finished runs (a settings sweep): the settings in which each run differs from the
+    first, its RL curve (reward, true success with the simulator as W, clip fraction, approx KL)
+    and the per-trial outcomes of its evaluations."""
+    base, rows = None, []
+    for run in runs:
+        cfg = json.load(open(os.path.join(run, "config.json")))
+        base = base or cfg
+        curve = read_metrics(os.path.join(run, "metrics.jsonl"), "rl")
+        last = {r["iteration"]: r for r in curve}  # a resumed run may repeat an iteration
+        evals = json.load(open(os.path.join(run, "summary.json")))["eval"]
+        rows.append({"run": run, "settings": {k: v for k, v in cfg.items() if v != base[k] and k != "out"},
+                     "config": cfg, "curve": [{k: last[i].get(k) for k in ("iteration", "reward", "r_traj", "r_goal",
+                                                                            "sim_success", "clip_frac", "approx_kl")}
+                                              for i in sorted(last)],
+                     "eval": {arm: {k: r[k] for k in ("first_seed", "outcomes", "control_steps")} for arm, r in evals.items()}})
+        e = rows[-1]["eval"]
+        sims = [c["sim_success"] for c in rows[-1]["curve"] if c["sim_success"] is not None]
+        print(f"{run:40s} {json.dumps(rows[-1]['settings']):60s} sft {np.mean(e['sft']['outcomes']):6.1%}  rl "
+              f"{np.mean(e['rl']['outcomes']):6.1%} (n={len(e['rl']['outcomes'])})" + (
+                  f"  sim success {sims[0]:.2f} -> {sims[-1]:.2f}" if sims else ""), flush=True)
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    train.write_json(out, {"runs": rows})
+    return {"runs": rows}
 
 
 # ------------------------------------------------------------------------------------ figures (Pillow only)
@@ -655,10 +755,13 @@ def print_bench(res: dict) -> None:
 
 COMMANDS = {
     "q1": "Q1: imagined vs world-model success at the SFT snapshots of a run (q1.json, q1.png)",
-    "q2": "Q2: the full pipeline for several training seeds sharing data and world model, plus the action-only "
-          "baseline (q2.json)",
+    "q2": "Q2: SFT, RL with the learned world model, RL with the simulator as world model, and the action-only "
+          "baseline, for several training seeds (results/q2_<task>.json)",
     "q3": "Q3: RL with the trajectory-only and goal-only rewards from a run's SFT model (q3.json, q3.png)",
     "q4": "Q4: reward vs predicted and true success of rollouts of a run's RL policy (q4.json, q4_*.png)",
+    "reward": "before RL: AUROC of each reward term against true success, simulator vs learned world model "
+              "(reward_truth.json)",
+    "gather": "one table of finished runs, e.g. a settings sweep (results JSON with per-trial outcomes)",
     "fidelity": "the world model's PSNR on held-out clips against copying the last frame (fidelity.json)",
     "gap": "imagined / world-model / simulator strips of held-out episodes (pictures/*.png)",
     "bench": "speed measured side by side in one run (bench.json)",
@@ -688,13 +791,23 @@ def main(argv=None):
     if cmd == "q2":
         p = train.config_parser("experiments.py q2", COMMANDS[cmd] + ". Takes every flag of train.py.")
         p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default 0 1 2)")
+        p.add_argument("--results", default=None, help="per-trial outcomes (default results/q2_<task>.json)")
         a = p.parse_args(rest)
         try:
             cfg = train.config_from(a).resolved()
         except ValueError as err:
             p.error(str(err))
         out = a.out or os.path.join("runs", f"q2_{cfg.task}")
-        return q2(replace(cfg, out=out), a.seeds, out)
+        return q2(replace(cfg, out=out), a.seeds, out, a.results or os.path.join("results", f"q2_{cfg.task}.json"))
+    if cmd == "gather":
+        p = argparse.ArgumentParser(prog="experiments.py gather", description=COMMANDS[cmd])
+        p.add_argument("--runs", nargs="+", required=True, help="finished run directories (the first is the base)")
+        p.add_argument("--out", required=True, help="the JSON file to write")
+        a = p.parse_args(rest)
+        for run in a.runs:
+            if not os.path.isfile(os.path.join(run, "summary.json")):
+                p.error(f"--runs: {run!r} is not a finished run directory (no summary.json)")
+        return gather(a.runs, a.out)
     p = argparse.ArgumentParser(prog=f"experiments.py {cmd}", description=COMMANDS[cmd])
     p.add_argument("--run", required=cmd != "bench", default=None, help="a finished run directory of 'python train.py'"
                    + (" (default: untrained models, no sampler row)" if cmd == "bench" else ""))
@@ -705,6 +818,11 @@ def main(argv=None):
     if cmd == "q4":
         p.add_argument("--groups", type=_positive("--groups"), default=8, help="reset states per split (default 8)")
         p.add_argument("--group-size", type=_positive("--group-size"), default=16, help="rollouts per state (default 16)")
+    if cmd == "reward":
+        p.add_argument("--groups", type=_positive("--groups"), default=16, help="held-out reset states (default 16)")
+        p.add_argument("--group-size", type=_positive("--group-size"), default=16, help="rollouts per state (default 16)")
+        p.add_argument("--chunks", type=_positive("--chunks"), default=None, help="N (default: the run's)")
+        p.add_argument("--out", default=None, help="JSON file (default RUN/reward_truth.json)")
     if cmd == "gap":
         p.add_argument("--policy", default="sft.pt", help="checkpoint in the run directory (default sft.pt)")
         p.add_argument("--episodes", type=_positive("--episodes"), default=2, help="held-out episodes (default 2)")
@@ -726,6 +844,12 @@ def main(argv=None):
         return q4(a.run, a.groups, a.group_size)
     if cmd == "gap":
         return gap(a.run, a.policy, a.episodes)
+    if cmd == "reward":
+        res = reward_truth(a.run, a.groups, a.group_size, a.chunks)
+        path = a.out or os.path.join(a.run, "reward_truth.json")
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        train.write_json(path, res)
+        return res
     return {"q3": q3, "fidelity": fidelity}[cmd](a.run)
 
 

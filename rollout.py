@@ -48,6 +48,13 @@ def resets_from(episodes: list) -> list:
                   ep.get("seed")) for ep in episodes]
 
 
+def expert_resets(task: str, count: int, first_seed: int, image_size: int, cameras) -> list:
+    """D_reset from simulator states: seeds first_seed.., each with the final frame of the
+    scripted expert from that state as its goal image (privileged: the simulator only)."""
+    env = ur5.UR5Sim(task, image_size=image_size, cameras=cameras)
+    return resets_from([ur5.record_episode(env, ur5.expert_policy(env), seed=s) for s in range(first_seed, first_seed + count)])
+
+
 @dataclass
 class Rollout:
     """What Alg. 1 stores for the update, indexed [B, G, N, ...] (groups, members, chunks).

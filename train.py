@@ -14,7 +14,8 @@ experiments of the Results section (success classifier, Q1-Q4, benchmark, figure
 experiments.py, which nothing here imports.
 
 Seeds: demonstrations use simulator seeds DEMO_SEED + i, the world model's play data PLAY_SEED + i,
-evaluation EVAL_SEED + i by default; the three ranges never overlap, so evaluation is held out.
+extra RL reset states (--resets) RESET_SEED + i, evaluation EVAL_SEED + i by default; the ranges
+never overlap, so evaluation is held out.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ import ur5
 from wam import FLOW_SHIFT, UNIPC_STEPS, Condition, WAMConfig, WorldActionModel, video_frames
 from world_model import ActionConditionedWorldModel, WMConfig
 
-DEMO_SEED, PLAY_SEED, EVAL_SEED = 0, 100_000, 1_000_000
+DEMO_SEED, PLAY_SEED, RESET_SEED, EVAL_SEED = 0, 100_000, 200_000, 1_000_000
 
 
 class RunError(ValueError):
@@ -100,6 +101,8 @@ class Config:
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
     # RL (Alg. 1), the paper's defaults
     iterations: int = _f(16, "RL iterations (rollout + update)", AT_LEAST_1)
+    resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
+                     "the expert's final frame as goal)", AT_LEAST_0)
     groups: int = _f(8, "B: groups (reset states) per iteration", AT_LEAST_1)
     group_size: int = _f(16, "G: trajectories per group", (lambda v: v >= 2, ">= 2 (one has no relative advantage)"))
     chunks: int = _f(5, "N: chunks per trajectory", AT_LEAST_1)
@@ -191,7 +194,6 @@ def resolve_device(name: str) -> torch.device:
 
 # ------------------------------------------------------------------------------------ files that survive a kill
 
-
 def write_json(path: str, obj) -> None:
     ur5.atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
 
@@ -241,8 +243,7 @@ class Log:
 
     def __call__(self, stage: str, **row):
         with open(self.path, "a+b") as f:
-            end = f.seek(0, os.SEEK_END)
-            torn = end > 0 and f.seek(end - 1) >= 0 and f.read(1) != b"\n"
+            torn = f.seek(0, os.SEEK_END) > 0 and f.seek(-1, os.SEEK_END) >= 0 and f.read(1) != b"\n"
             f.write((b"\n" if torn else b"") + (json.dumps({"stage": stage, **row}) + "\n").encode())
 
 
@@ -448,8 +449,8 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     repeats the uninterrupted one. ``on_rollout(roll, resets)`` may add metrics (the experiments'
     model-space success). Returns (metrics, rollout)."""
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
-    rng = np.random.default_rng([cfg.seed, it])
-    chosen = [resets[i] for i in rng.choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)]
+    pick = np.random.default_rng([cfg.seed, it]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
+    chosen = [resets[i] for i in pick]
     lam_traj, lam_goal = cfg.lambdas
     t0 = time.time()
     roll = rollout.cross_model_rollout(wam, world_model, chosen, cfg.group_size, cfg.chunks, generator=g,
@@ -515,8 +516,7 @@ def evaluate(wam: WorldActionModel, task: str, episodes: int, first_seed: int, *
     ends at the first control step where ``success()`` holds, or at the task's time limit. Time is
     simulated seconds (control steps / control_hz)."""
     wam.eval()
-    g = torch.Generator().manual_seed(seed)
-    cfg = wam.config
+    g, cfg = torch.Generator().manual_seed(seed), wam.config
     envs = [ur5.UR5Sim(task, image_size=cfg.image_size, cameras=cfg.cameras, control_hz=cfg.control_hz)
             for _ in range(min(pool, episodes))]
     results, start = [], time.time()
@@ -542,7 +542,8 @@ def evaluate(wam: WorldActionModel, task: str, episodes: int, first_seed: int, *
     ok = [r for r in results if r[0]]
     s = len(ok)
     out = {"success_rate": s / episodes, "successes": s, "episodes": episodes, "ci95": wilson(s, episodes),
-           "first_seed": first_seed, "sampling_seed": seed, "successful_seeds": [r[3] for r in ok]}
+           "first_seed": first_seed, "sampling_seed": seed, "successful_seeds": [r[3] for r in ok],
+           "outcomes": [r[0] for r in results], "control_steps": [r[1] if r[0] else None for r in results]}
     for name, col in (("time_s", 2), ("control_steps", 1)):
         vals = [r[col] for r in ok]
         out[f"mean_{name}"] = float(np.mean(vals)) if vals else None
@@ -574,7 +575,7 @@ STAGES = {
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_width", "wm_depth", "wm_steps", "wm_batch",
                                        "wm_lr", "val_every"), ("demos", "play")),
-    "rl": ("rl.pt", ("world_model", "groups", "group_size", "chunks", "gamma", "probes", "clip_eps", "epochs",
+    "rl": ("rl.pt", ("world_model", "resets", "groups", "group_size", "chunks", "gamma", "probes", "clip_eps", "epochs",
                      "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio", "reward", "lam_traj", "lam_goal",
                      "unipc_steps", "shift"), ("sft", "world_model")),
 }
@@ -682,8 +683,7 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
         path = os.path.join(cfg.out, STAGES[key][0])
 
         def make():
-            eps = ur5.collect(cfg.task, count, first_seed, kind, cfg.image_size, cfg.views)
-            ur5.save_episodes(path, eps)
+            ur5.save_episodes(path, eps := ur5.collect(cfg.task, count, first_seed, kind, cfg.image_size, cfg.views))
             return eps
 
         return stage(name, key, make, lambda: _loaded(path))
@@ -703,8 +703,10 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
     else:
         wm = stage("world model", "world_model", lambda: train_world_model(cfg, train_eps + play_train, play_val, log),
                    lambda: load_model(wm_path, ActionConditionedWorldModel, cfg.device).freeze())
-    rl_wam = stage("rl", "rl", lambda: rl_stage(cfg, load_model(sft_path, WorldActionModel, cfg.device), wm,
-                                               rollout.resets_from(train_eps), log, resume))
+    resets = rollout.resets_from(train_eps) if not cfg.resets else rollout.expert_resets(
+        cfg.task, cfg.resets, RESET_SEED, cfg.image_size, cfg.views)
+    rl_wam = stage("rl", "rl", lambda: rl_stage(cfg, load_model(sft_path, WorldActionModel, cfg.device), wm, resets,
+                                               log, resume))
     results = {}
     for name, model in (("sft", wam), ("rl", rl_wam)):
         results[name] = stage(f"eval {name}", None, lambda model=model: evaluate(

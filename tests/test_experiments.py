@@ -105,3 +105,37 @@ def test_a_torn_metrics_line_is_completed_and_skipped(tmp_path, capsys):
     log("rl", iteration=2)
     assert [r["iteration"] for r in experiments.read_metrics(log.path, "rl")] == [1, 2]
     assert "skipped 1 torn line" in capsys.readouterr().err
+
+
+def test_reward_truth_ranks_each_term_against_the_simulator(micro_run):
+    res = experiments.reward_truth(micro_run, groups=2, group_size=3, chunks=1)
+    for world in ("sim", "learned"):
+        r = res[world]
+        assert np.array(r["truth"]).shape == (2, 3)
+        for term in ("traj", "goal", "combined"):
+            assert np.array(r[term]["return"]).shape == (2, 3) and 0 <= r[term]["groups_with_both"] <= 2
+            assert np.isnan(r[term]["auroc_pooled"]) or 0 <= r[term]["auroc_pooled"] <= 1
+
+
+def test_within_group_auroc_ignores_groups_with_one_outcome():
+    score = np.array([[0.1, 0.9, 0.5], [3.0, 2.0, 1.0], [1.0, 2.0, 3.0]])
+    truth = np.array([[False, True, False], [True, True, True], [True, False, False]])
+    assert experiments._within_groups(score, truth) == (0.5, 2)  # group 0: 1.0, group 2: 0.0; group 1 has no failure
+
+
+def test_q2_writes_three_arms_per_trial(tmp_path):
+    results = tmp_path / "q2.json"
+    cfg = replace(MICRO, out=str(tmp_path / "q2"), eval_episodes=2).resolved()
+    summary = experiments.q2(cfg, [0, 1], cfg.out, str(results))
+    saved = json.load(open(results))
+    assert saved["first_seed"] == train.EVAL_SEED and saved["episodes"] == 2 and saved["seeds"] == [0, 1]
+    assert set(saved["arms"]) == {"sft", "rl_learned", "rl_sim", "action_only"}
+    assert all(len(saved["arms"][arm][s]) == 2 for arm in saved["arms"] for s in ("0", "1"))
+    assert summary["pooled"]["sft"]["episodes"] == 4
+    # the second seed shares the first's world model; its simulator arm shares its SFT model
+    q2 = tmp_path / "q2"
+    assert os.stat(q2 / "seed1" / "world_model.pt").st_ino == os.stat(q2 / "seed0" / "world_model.pt").st_ino
+    assert os.stat(q2 / "seed1_sim" / "sft.pt").st_ino == os.stat(q2 / "seed1" / "sft.pt").st_ino
+    table = experiments.gather([str(q2 / "seed0"), str(q2 / "seed0_sim")], str(tmp_path / "sweep.json"))
+    assert table["runs"][1]["settings"] == {"world_model": "sim"}
+    assert all(c["sim_success"] is not None for c in table["runs"][1]["curve"])
