@@ -205,10 +205,11 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
     levels from the last observed frame), where the static background cannot hide the difference."""
     se = dict(model=0.0, copy=0.0, model_changed=0.0, copy_changed=0.0)
     n = n_changed = 0
+    g = torch.Generator().manual_seed(0)  # a generative world model's sampling noise
     with torch.no_grad():
         for s in range(0, len(data), batch):
             b = data.wm_batch(np.arange(s, min(s + batch, len(data))), model.config)
-            pred = model.predict(b["images"], b["poses_history"], b["poses_future"]).cpu()
+            pred = model.predict(b["images"], b["poses_history"], b["poses_future"], g).cpu()
             copy = b["images"][:, -1:]
             moving = ((b["target"] - copy).abs() > changed).any(-3, keepdim=True).expand_as(b["target"])
             for name, guess in (("model", pred), ("copy", copy)):
@@ -227,17 +228,64 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
             "changed_fraction": n_changed / n, "clips": len(data)}
 
 
-def fidelity(run: str) -> dict:
-    """The world model of a run on the clips of its held-out play episodes (``fidelity.json``)."""
+def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int | None = None,
+             rl_policy: str | None = None) -> dict:
+    """How far a run's world model tracks the simulator (``fidelity.json``): PSNR on the clips of
+    the held-out play episodes against copying the last frame, and on rollouts of the run's SFT
+    policy and of an RL policy (``rl_policy``, default the run's ``rl.pt``) from held-out states
+    the success classifier on the predicted final frames and each reward term against the truth
+    (the simulator executing the same actions), plus the wall time it took to train.
+    ``sample_steps`` overrides a generative model's UniPC steps."""
     cfg, wm, _ = load_run(run)
+    if sample_steps:
+        wm.config.sample_steps = sample_steps
     play_val = train.split(ur5.load_episodes(os.path.join(run, "play.npz")))[1]
-    res = psnr_table(wm, train.Chunks(play_val, cfg.wam_config(), wm.config))
+    res = psnr_table(wm, rollout.Chunks(play_val, cfg.wam_config(), wm.config))
     db = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731  (None: no pixel changed)
     print(f"world model PSNR on {res['clips']} held-out play clips {db(res['psnr_model'])} dB vs copy-last-frame "
           f"{db(res['psnr_copy_last'])} dB; on the {res['changed_fraction']:.1%} of pixels that change "
-          f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB")
+          f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB", flush=True)
+    clf, _ = classifier(run)
+    resets = held_out_resets(cfg.task, groups, cfg.eval_first_seed + 900_000, cfg.image_size, cfg.views)
+    for policy, path in (("sft", os.path.join(run, "sft.pt")), ("rl", rl_policy or os.path.join(run, "rl.pt"))):
+        wam = train.load_model(path, WorldActionModel, cfg.device).eval()
+        roll = rollout.cross_model_rollout(wam, wm, resets, group_size, cfg.chunks, generator=torch.Generator().manual_seed(3),
+                                           num_steps=cfg.unipc_steps, shift=cfg.shift)
+        truth = sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size)
+        prob = model_success(clf, roll, resets).numpy()
+        res[policy] = {"policy": path, "auroc_classifier_vs_truth": auroc(prob, truth),
+                       "classifier_success": float((prob > 0.5).mean()),
+                       "true_success": float(truth.mean()), "reward": rank_terms(roll, truth, cfg)}
+        print(f"   {policy}: classifier on predicted final frames vs truth AUROC "
+              f"{res[policy]['auroc_classifier_vs_truth']:.3f} (classifier success {res[policy]['classifier_success']:.2f}, "
+              f"true {res[policy]['true_success']:.2f}); combined reward vs truth AUROC within groups "
+              f"{res[policy]['reward']['combined']['auroc_within_groups']:.3f}", flush=True)
+    res["train_s"] = sum(r["seconds"] for r in read_metrics(os.path.join(run, "metrics.jsonl"), "wall")
+                         if r["name"] == "world model")
+    res["sample_steps"] = wm.config.sample_steps if wm.config.generative else 0
     train.write_json(os.path.join(run, "fidelity.json"), res)
     return res
+
+
+def world_models(runs: list, out: str | None, groups: int = 16, group_size: int = 16, sample_steps=None,
+                 rl_policy: str | None = None) -> dict:
+    """``fidelity`` of several runs' world models in one JSON; the top-level keys are those of the
+    run whose world-model settings are train.py's defaults (the model a plain run trains)."""
+    default = {k: v for k, v in train.stage_key(train.Config(), "world_model").items() if k.startswith(("wm_", "policy"))}
+    models, top = {}, {}
+    for run in runs:
+        r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy)
+        cfg = json.load(open(os.path.join(run, "config.json")))
+        if all(cfg.get(k) == v for k, v in default.items()):
+            top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
+                   "copy_psnr_changing_db": r["psnr_copy_last_changed"],
+                   "auroc_classifier_vs_truth": r["sft"]["auroc_classifier_vs_truth"],
+                   "auroc_reward_vs_truth": r["sft"]["reward"]["combined"]["auroc_within_groups"]}
+    result = {**top, "models": models}
+    if out:
+        os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+        train.write_json(out, result)
+    return result
 
 
 # ------------------------------------------------------------------------------------ gap pictures
@@ -281,7 +329,7 @@ def gap(run: str, policy: str = "sft.pt", episodes: int = 2) -> list:
     w_idx = [round(t / hz * wm.config.frame_hz) - 1 for t in times]
     for ep in range(episodes):
         obs = env.reset(cfg.eval_first_seed + ep)
-        hist = rollout.WorldModelHistory(wm, obs.images[None], np.append(obs.tcp, obs.gripper)[None], hz)
+        hist = rollout.WorldModelHistory(wm, obs.images[None], np.append(obs.tcp, obs.gripper)[None], hz, g)
         for k in range(env.max_chunks):
             _, video_c, actions = wam.sample(obs.images[None], env.instruction, generator=g,
                                              num_steps=cfg.unipc_steps, shift=cfg.shift)
@@ -315,7 +363,8 @@ def paired_rollout(wam, world_model, resets: list, group_size: int, num_chunks: 
     G = group_size
     instructions = [r.instruction for r in resets for _ in range(G)]
     history = rollout.WorldModelHistory(world_model, np.repeat(np.stack([r.images for r in resets]), G, 0),
-                                        np.repeat(np.stack([r.pose for r in resets]), G, 0), wam.config.control_hz)
+                                        np.repeat(np.stack([r.pose for r in resets]), G, 0), wam.config.control_hz,
+                                        generator)
     obs, actions = rollout.ext_obs(history.frames), []
     for _ in range(num_chunks):
         video_c, a = wam.decode(wam.sample_latent(wam.condition(obs, instructions), generator, num_steps, shift))
@@ -504,6 +553,20 @@ def _within_groups(score: np.ndarray, truth: np.ndarray):
     return (float(np.mean([auroc(score[b], truth[b]) for b in both])) if both else float("nan")), len(both)
 
 
+def rank_terms(roll: rollout.Rollout, truth: np.ndarray, cfg: train.Config) -> dict:
+    """Each term's return (the trajectory term, the goal term, the combined reward of cfg's
+    lambdas, all discounted from the first chunk) and its AUROC for ``truth [B, G]``."""
+    both = reward.combined_reward(roll.r_traj, roll.r_goal, cfg.lam_traj, cfg.lam_goal)
+    returns = {"traj": reward.suffix_returns(roll.r_traj, cfg.gamma)[..., 0], "goal": roll.r_goal,
+               "combined": reward.suffix_returns(both, cfg.gamma)[..., 0]}
+    out = {}
+    for term, ret in returns.items():
+        within, n = _within_groups(ret.cpu().numpy(), truth)
+        out[term] = {"return": ret.tolist(), "auroc_within_groups": within, "groups_with_both": n,
+                     "auroc_pooled": auroc(ret.cpu().numpy(), truth)}
+    return out
+
+
 def reward_truth(run: str, groups: int = 16, group_size: int = 16, chunks: int | None = None,
                  policy: str = "sft.pt") -> dict:
     """Before any RL: rollouts of a run's SFT policy from held-out states, with the simulator and
@@ -524,15 +587,7 @@ def reward_truth(run: str, groups: int = 16, group_size: int = 16, chunks: int |
                                            num_steps=cfg.unipc_steps, shift=cfg.shift)
         truth = (roll.sim_success.numpy() if roll.sim_success is not None
                  else sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size))
-        both = reward.combined_reward(roll.r_traj, roll.r_goal, cfg.lam_traj, cfg.lam_goal)
-        returns = {"traj": reward.suffix_returns(roll.r_traj, cfg.gamma)[..., 0], "goal": roll.r_goal,
-                   "combined": reward.suffix_returns(both, cfg.gamma)[..., 0]}
-        res = {"success_rate": float(truth.mean()), "truth": truth.tolist()}
-        for term, ret in returns.items():
-            within, n = _within_groups(ret.cpu().numpy(), truth)
-            res[term] = {"return": ret.tolist(), "auroc_within_groups": within, "groups_with_both": n,
-                         "auroc_pooled": auroc(ret.cpu().numpy(), truth)}
-        out[name] = res
+        res = out[name] = {"success_rate": float(truth.mean()), "truth": truth.tolist(), **rank_terms(roll, truth, cfg)}
         print(f"[reward] {name:7s} true success {res['success_rate']:.2f}; AUROC within groups (groups with both "
               f"outcomes) traj {res['traj']['auroc_within_groups']:.3f}, goal {res['goal']['auroc_within_groups']:.3f}, "
               f"combined {res['combined']['auroc_within_groups']:.3f} ({res['combined']['groups_with_both']}/{groups}); "
@@ -716,7 +771,7 @@ def bench(run: str | None = None, cfg: train.Config | None = None) -> dict:
                                         "render_only_fast": 1 / fr, "render_only_default": 1 / dr}
     model = WorldActionModel(cfg.wam_config())
     model.set_action_stats(np.concatenate([e["actions"] for e in demos]))
-    data = train.Chunks(demos, model.config, cfg.wm_config())
+    data = rollout.Chunks(demos, model.config, cfg.wm_config())
     batch = data.wam_batch(np.arange(cfg.sft_batch) % len(data), model.video_times())
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
 
@@ -762,7 +817,7 @@ COMMANDS = {
     "reward": "before RL: AUROC of each reward term against true success, simulator vs learned world model "
               "(reward_truth.json)",
     "gather": "one table of finished runs, e.g. a settings sweep (results JSON with per-trial outcomes)",
-    "fidelity": "the world model's PSNR on held-out clips against copying the last frame (fidelity.json)",
+    "fidelity": "world models against the simulator: PSNR, classifier and reward AUROC vs the truth, training time",
     "gap": "imagined / world-model / simulator strips of held-out episodes (pictures/*.png)",
     "bench": "speed measured side by side in one run (bench.json)",
 }
@@ -808,6 +863,21 @@ def main(argv=None):
             if not os.path.isfile(os.path.join(run, "summary.json")):
                 p.error(f"--runs: {run!r} is not a finished run directory (no summary.json)")
         return gather(a.runs, a.out)
+    if cmd == "fidelity":
+        p = argparse.ArgumentParser(prog="experiments.py fidelity", description=COMMANDS[cmd])
+        p.add_argument("--runs", nargs="+", required=True, help="finished run directories, one world model each")
+        p.add_argument("--sample-steps", type=_positive("--sample-steps"), default=None,
+                       help="UniPC steps of a generative world model (default: the one it was trained with)")
+        p.add_argument("--groups", type=_positive("--groups"), default=16, help="held-out reset states (default 16)")
+        p.add_argument("--group-size", type=_positive("--group-size"), default=16, help="rollouts per state (default 16)")
+        p.add_argument("--rl-policy", default=None, help="the RL policy whose rollouts are judged (default: each run's "
+                       "rl.pt), e.g. one trained with the simulator as world model, the same for every world model")
+        p.add_argument("--out", default=None, help="one JSON of all the runs (e.g. results/world_model_laptop.json)")
+        a = p.parse_args(rest)
+        for run in a.runs:
+            if not os.path.isfile(os.path.join(run, "summary.json")):
+                p.error(f"--runs: {run!r} is not a finished run directory (no summary.json)")
+        return world_models(a.runs, a.out, a.groups, a.group_size, a.sample_steps, a.rl_policy)
     p = argparse.ArgumentParser(prog=f"experiments.py {cmd}", description=COMMANDS[cmd])
     p.add_argument("--run", required=cmd != "bench", default=None, help="a finished run directory of 'python train.py'"
                    + (" (default: untrained models, no sampler row)" if cmd == "bench" else ""))
@@ -850,7 +920,7 @@ def main(argv=None):
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         train.write_json(path, res)
         return res
-    return {"q3": q3, "fidelity": fidelity}[cmd](a.run)
+    return q3(a.run)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ import torch
 import fpo
 import reward
 import ur5
-from wam import FLOW_SHIFT, UNIPC_STEPS, Condition, resize_frames
+from wam import FLOW_SHIFT, UNIPC_STEPS, Condition, WAMConfig, resize_frames, video_frames
+from world_model import WMConfig
 
 
 @dataclass
@@ -46,6 +47,17 @@ def resets_from(episodes: list) -> list:
     frame as the goal image I_g* (a predefined visual goal for that reset)."""
     return [Reset(ep["images"][0], str(ep["instruction"]), ep["images"][-1], np.append(ep["tcp"][0], ep["gripper"][0]),
                   ep.get("seed")) for ep in episodes]
+
+
+def wam_policy(wam, seed: int, num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT):
+    """The WAM as a policy factory for ``ur5.collect``: episode i samples each chunk from the
+    camera images with noise seeded ``seed + i`` (its own executions, e.g. world-model data)."""
+    def make(env, rng, i):
+        g = torch.Generator().manual_seed(seed + i)
+        return lambda obs: wam.sample(obs.images[None], env.instruction, generator=g, num_steps=num_steps,
+                                      shift=shift)[2][0].cpu().double().numpy()
+
+    return make
 
 
 def expert_resets(task: str, count: int, first_seed: int, image_size: int, cameras) -> list:
@@ -126,6 +138,56 @@ def episode_poses(ep: dict, control_hz: float, pose_hz: float) -> np.ndarray:
     return np.concatenate([start[None], stream[0].double().numpy()])
 
 
+class Chunks:
+    """Every (episode, t) training example of a set of episodes, frames stored once at the world
+    model's size; actions at the WAM's ``control_hz``, poses resampled to the world model's ``pose_hz``."""
+
+    def __init__(self, episodes: list, wam_cfg: WAMConfig, wm_cfg: WMConfig):
+        size, control_hz, pose_hz = wm_cfg.image_size, wam_cfg.control_hz, wm_cfg.pose_hz
+        self.chunk, self.rate = wam_cfg.chunk, int(pose_hz / control_hz)
+        self.frames = torch.cat([video_frames(ep["images"], size) for ep in episodes])
+        self.actions = torch.as_tensor(np.concatenate([ep["actions"] for ep in episodes]), dtype=torch.float32)
+        self.poses = torch.as_tensor(np.concatenate([episode_poses(ep, control_hz, pose_hz) for ep in episodes]),
+                                     dtype=torch.float32)
+        lengths = [len(ep["actions"]) for ep in episodes]
+        f0, a0 = np.cumsum([0] + [n + 1 for n in lengths])[:-1], np.cumsum([0] + lengths)[:-1]
+        p0 = np.cumsum([0] + [n * self.rate + 1 for n in lengths])[:-1]
+        self.instructions = [ep["instruction"] for ep in episodes]
+        ep_of = np.repeat(np.arange(len(episodes)), lengths)
+        t = np.concatenate([np.arange(n) for n in lengths])
+        self.index = {"ep": ep_of, "t": t, "T": np.array(lengths)[ep_of], "f0": f0[ep_of], "a0": a0[ep_of],
+                      "p0": p0[ep_of]}
+
+    def __len__(self):
+        return len(self.index["t"])
+
+    def _rows(self, idx, offsets, lo, hi, base):
+        ix = self.index
+        t = ix["t"][idx][:, None] + np.asarray(offsets)[None]
+        return torch.as_tensor(ix[base][idx][:, None] + np.clip(t, lo, hi(ix["T"][idx])[:, None]))
+
+    def wam_batch(self, idx, video_times: list) -> dict:
+        """The conditioning frame, the frames ``video_times`` control steps later (the WAM's
+        ``video_times()``) and the next H_a actions; past an episode's end its last frame and
+        action hold."""
+        fr = self._rows(idx, [0] + list(video_times), 0, lambda T: T, "f0")
+        ac = self._rows(idx, range(self.chunk), 0, lambda T: T - 1, "a0")
+        return {"video": self.frames[fr].float(), "actions": self.actions[ac],
+                "instructions": [self.instructions[e] for e in self.index["ep"][idx]]}
+
+    def wm_batch(self, idx, cfg: WMConfig) -> dict:
+        """History + current frame, pose history and future poses, and the next T_w frames."""
+        r = self.rate
+        frames = self._rows(idx, range(-cfg.history_frames, 1), 0, lambda T: T, "f0")
+        target = self._rows(idx, range(1, cfg.frames + 1), 0, lambda T: T, "f0")
+        t_p = self.index["t"][idx] * r
+        ph = torch.as_tensor(self.index["p0"][idx][:, None] + np.clip(t_p[:, None] + np.arange(1 - cfg.history_poses, 1), 0, None))
+        pf = torch.as_tensor(self.index["p0"][idx][:, None] + np.minimum(
+            t_p[:, None] + np.arange(1, cfg.future_poses + 1), (self.index["T"][idx] * r)[:, None]))
+        return {"images": self.frames[frames].float(), "poses_history": self.poses[ph], "poses_future": self.poses[pf],
+                "target": self.frames[target].float()}
+
+
 def ext_obs(video_w: torch.Tensor) -> np.ndarray:
     """Ext_obs of `eq:model-transition`: the latest multi-view frame of the consequence video
     ``[B, T, V, 3, H, W]`` as the next observation, uint8 ``[B, V, H, W, 3]``."""
@@ -150,9 +212,9 @@ class WorldModelHistory:
     frames (the prediction in a rollout, what a camera saw on a real robot) and the commanded poses.
     """
 
-    def __init__(self, world_model, images: np.ndarray, poses, control_hz: float):
+    def __init__(self, world_model, images: np.ndarray, poses, control_hz: float, generator=None):
         cfg = world_model.config
-        self.world_model, self.control_hz = world_model, control_hz
+        self.world_model, self.control_hz, self.generator = world_model, control_hz, generator
         self.frames = world_model.resize(as_video(images)).expand(-1, 1 + cfg.history_frames, -1, -1, -1, -1)
         self.poses = torch.as_tensor(poses, dtype=torch.float32, device=world_model.device)[:, None].expand(
             -1, cfg.history_poses, -1)
@@ -160,7 +222,7 @@ class WorldModelHistory:
     def predict(self, actions):
         """(V^W ``[M, T_w, V, 3, S, S]``, the commanded future poses ``[M, T_w * pose_hz / frame_hz, 7]``)."""
         future = T_a(actions, self.poses[:, -1], self.control_hz, self.world_model.config.pose_hz)
-        return self.world_model.predict(self.frames, self.poses, future), future
+        return self.world_model.predict(self.frames, self.poses, future, self.generator), future
 
     def advance(self, video: torch.Tensor, future_poses: torch.Tensor) -> None:
         cfg = self.world_model.config
@@ -222,12 +284,13 @@ class SimulatorHistory:
         self.frames = video[:, -1:]
 
 
-def start_history(world_model, resets, group_size: int, control_hz: float):
-    """The world model's side of B * G members sharing each reset (`eq:shared-reset`)."""
+def start_history(world_model, resets, group_size: int, control_hz: float, generator=None):
+    """The world model's side of B * G members sharing each reset (`eq:shared-reset`); a generative
+    world model samples with ``generator``."""
     if isinstance(world_model, SimulatorWorldModel):
         return SimulatorHistory(world_model, resets, group_size)
     return WorldModelHistory(world_model, np.repeat(np.stack([r.images for r in resets]), group_size, 0),
-                             np.repeat(np.stack([r.pose for r in resets]), group_size, 0), control_hz)
+                             np.repeat(np.stack([r.pose for r in resets]), group_size, 0), control_hz, generator)
 
 
 def consequence_start(wam, world_model) -> int:
@@ -253,7 +316,7 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     start = consequence_start(wam, world_model)
     instructions = [r.instruction for r in resets for _ in range(G)]
     goal = world_model.resize(as_video(np.stack([r.goal for r in resets]))[:, 0]).repeat_interleave(G, 0)
-    history = start_history(world_model, resets, G, wam.config.control_hz)
+    history = start_history(world_model, resets, G, wam.config.control_hz, generator)
     obs = ext_obs(history.frames)  # the model world runs at the world model's resolution from the start
     out = {k: [] for k in ("z", "latent", "words", "actions", "obs", "video_c", "video_w", "r_traj")}
     for _ in range(N):

@@ -14,8 +14,8 @@ experiments of the Results section (success classifier, Q1-Q4, benchmark, figure
 experiments.py, which nothing here imports.
 
 Seeds: demonstrations use simulator seeds DEMO_SEED + i, the world model's play data PLAY_SEED + i,
-extra RL reset states (--resets) RESET_SEED + i, evaluation EVAL_SEED + i by default; the ranges
-never overlap, so evaluation is held out.
+extra RL reset states (--resets) RESET_SEED + i, the SFT policy's executions (--policy-episodes)
+POLICY_SEED + i, evaluation EVAL_SEED + i by default; the ranges never overlap, so evaluation is held out.
 """
 from __future__ import annotations
 
@@ -35,10 +35,10 @@ import fpo
 import reward
 import rollout
 import ur5
-from wam import FLOW_SHIFT, UNIPC_STEPS, Condition, WAMConfig, WorldActionModel, video_frames
+from wam import FLOW_SHIFT, UNIPC_STEPS, Condition, WAMConfig, WorldActionModel
 from world_model import ActionConditionedWorldModel, WMConfig
 
-DEMO_SEED, PLAY_SEED, RESET_SEED, EVAL_SEED = 0, 100_000, 200_000, 1_000_000
+DEMO_SEED, PLAY_SEED, RESET_SEED, POLICY_SEED, EVAL_SEED = 0, 100_000, 200_000, 300_000, 1_000_000
 
 
 class RunError(ValueError):
@@ -92,8 +92,13 @@ class Config:
     sft_lr: float = _f(3e-4, "SFT learning rate (AdamW, cosine decay)", POSITIVE)
     val_every: int = _f(250, "steps between validation losses (checkpoint selection)", AT_LEAST_1)
     snapshot_every: int = _f(500, "SFT steps between kept snapshots sft_step<k>.pt (for Q1; 0: none)", AT_LEAST_0)
-    # the world model: pretrained once, shared by runs that differ only in --seed
+    # the world model: pretrained once, shared by runs that differ only in --seed (unless it sees the SFT policy)
     wm_seed: int = _f(0, "world model init and minibatch seed", AT_LEAST_0)
+    policy_episodes: int = _f(0, "episodes of the SFT policy in the simulator, before RL, added to the world "
+                              "model's training data", AT_LEAST_0)
+    wm_sample_steps: int = _f(0, "0: a regression world model (the conditional mean); K: a generative one (flow "
+                              "matching) sampled in K UniPC steps", AT_LEAST_0)
+    wm_patch: int = _f(8, "world model patch (pixels)", AT_LEAST_1)
     wm_width: int = _f(128, "world model width", AT_LEAST_1)
     wm_depth: int = _f(4, "world model blocks", AT_LEAST_1)
     wm_steps: int = _f(5000, "world model training steps", AT_LEAST_1)
@@ -145,9 +150,8 @@ class Config:
         try:  # the models' own checks (patch, heads), before any work
             cfg.wam_config(), cfg.wm_config()
         except ValueError as err:
-            raise RunError(f"--latent-size, --wam-width, --head-width or --wm-width: {err}") from None
-        cfg.demos = cfg.demos or ur5.DEMOS[cfg.task]
-        cfg.out = cfg.out or os.path.join("runs", cfg.task)
+            raise RunError(f"--latent-size, --wam-width, --head-width, --wm-patch or --wm-width: {err}") from None
+        cfg.demos, cfg.out = cfg.demos or ur5.DEMOS[cfg.task], cfg.out or os.path.join("runs", cfg.task)
         return cfg
 
     @property
@@ -164,7 +168,8 @@ class Config:
                          cameras=self.views)
 
     def wm_config(self) -> WMConfig:
-        return WMConfig(image_size=self.latent_size, width=self.wm_width, depth=self.wm_depth, cameras=self.views)
+        return WMConfig(image_size=self.latent_size, patch=self.wm_patch, width=self.wm_width, depth=self.wm_depth,
+                        cameras=self.views, generative=self.wm_sample_steps > 0, sample_steps=max(1, self.wm_sample_steps))
 
 
 # The smoke run: a handful of laptop demonstrations and models that train in seconds.
@@ -179,16 +184,12 @@ def _bad(name: str, value, what: str):
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` is CUDA when available, else the CPU; a device this machine lacks is an error."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        dev = torch.device(name)
+        dev = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name)
     except RuntimeError:
         dev = None
-    if dev is None or dev.type not in ("cpu", "cuda"):
-        _bad("device", name, "auto, cpu, cuda or cuda:N")
-    if dev.type == "cuda" and (dev.index or 0) >= torch.cuda.device_count():
-        _bad("device", name, "a device this machine has (torch sees no such CUDA device)")
+    if dev is None or dev.type not in ("cpu", "cuda") or (dev.type == "cuda" and (dev.index or 0) >= torch.cuda.device_count()):
+        _bad("device", name, "auto, cpu, or cuda / cuda:N where torch sees that CUDA device")
     return dev
 
 
@@ -255,56 +256,6 @@ def _eta(start: float, done: int, total: int) -> str:
 # ------------------------------------------------------------------------------------ data
 
 
-class Chunks:
-    """Every (episode, t) training example of a set of episodes, frames stored once at the world
-    model's size; actions at the WAM's ``control_hz``, poses resampled to the world model's ``pose_hz``."""
-
-    def __init__(self, episodes: list, wam_cfg: WAMConfig, wm_cfg: WMConfig):
-        size, control_hz, pose_hz = wm_cfg.image_size, wam_cfg.control_hz, wm_cfg.pose_hz
-        self.chunk, self.rate = wam_cfg.chunk, int(pose_hz / control_hz)
-        self.frames = torch.cat([video_frames(ep["images"], size) for ep in episodes])
-        self.actions = torch.as_tensor(np.concatenate([ep["actions"] for ep in episodes]), dtype=torch.float32)
-        self.poses = torch.as_tensor(np.concatenate([rollout.episode_poses(ep, control_hz, pose_hz) for ep in episodes]),
-                                     dtype=torch.float32)
-        lengths = [len(ep["actions"]) for ep in episodes]
-        f0, a0 = np.cumsum([0] + [n + 1 for n in lengths])[:-1], np.cumsum([0] + lengths)[:-1]
-        p0 = np.cumsum([0] + [n * self.rate + 1 for n in lengths])[:-1]
-        self.instructions = [ep["instruction"] for ep in episodes]
-        ep_of = np.repeat(np.arange(len(episodes)), lengths)
-        t = np.concatenate([np.arange(n) for n in lengths])
-        self.index = {"ep": ep_of, "t": t, "T": np.array(lengths)[ep_of], "f0": f0[ep_of], "a0": a0[ep_of],
-                      "p0": p0[ep_of]}
-
-    def __len__(self):
-        return len(self.index["t"])
-
-    def _rows(self, idx, offsets, lo, hi, base):
-        ix = self.index
-        t = ix["t"][idx][:, None] + np.asarray(offsets)[None]
-        return torch.as_tensor(ix[base][idx][:, None] + np.clip(t, lo, hi(ix["T"][idx])[:, None]))
-
-    def wam_batch(self, idx, video_times: list) -> dict:
-        """The conditioning frame, the frames ``video_times`` control steps later (the WAM's
-        ``video_times()``) and the next H_a actions; past an episode's end its last frame and
-        action hold."""
-        fr = self._rows(idx, [0] + list(video_times), 0, lambda T: T, "f0")
-        ac = self._rows(idx, range(self.chunk), 0, lambda T: T - 1, "a0")
-        return {"video": self.frames[fr].float(), "actions": self.actions[ac],
-                "instructions": [self.instructions[e] for e in self.index["ep"][idx]]}
-
-    def wm_batch(self, idx, cfg: WMConfig) -> dict:
-        """History + current frame, pose history and future poses, and the next T_w frames."""
-        r = self.rate
-        frames = self._rows(idx, range(-cfg.history_frames, 1), 0, lambda T: T, "f0")
-        target = self._rows(idx, range(1, cfg.frames + 1), 0, lambda T: T, "f0")
-        t_p = self.index["t"][idx] * r
-        ph = torch.as_tensor(self.index["p0"][idx][:, None] + np.clip(t_p[:, None] + np.arange(1 - cfg.history_poses, 1), 0, None))
-        pf = torch.as_tensor(self.index["p0"][idx][:, None] + np.minimum(
-            t_p[:, None] + np.arange(1, cfg.future_poses + 1), (self.index["T"][idx] * r)[:, None]))
-        return {"images": self.frames[frames].float(), "poses_history": self.poses[ph], "poses_future": self.poses[pf],
-                "target": self.frames[target].float()}
-
-
 def split(episodes: list):
     """The paper's 4:1 train/test split, by episode (every fifth episode is held out)."""
     return [e for i, e in enumerate(episodes) if i % 5 != 4], [e for i, e in enumerate(episodes) if i % 5 == 4]
@@ -363,7 +314,7 @@ def train_wam(cfg: Config, train_eps, val_eps, log: Log, video: bool = True) -> 
     model = WorldActionModel(replace(cfg.wam_config(), **({} if video else {"future_frames": 0})))
     model.set_action_stats(np.concatenate([e["actions"] for e in train_eps]))
     model.to(cfg.device)
-    tr, va = Chunks(train_eps, model.config, cfg.wm_config()), Chunks(val_eps, model.config, cfg.wm_config())
+    tr, va = rollout.Chunks(train_eps, model.config, cfg.wm_config()), rollout.Chunks(val_eps, model.config, cfg.wm_config())
     name = "sft" if video else "action_only"
     times, path = model.video_times(), os.path.join(cfg.out, f"{name}.pt")
     fit(name, model, lambda idx, g: model.sft_loss(tr.wam_batch(idx, times), generator=g),
@@ -377,12 +328,12 @@ def train_world_model(cfg: Config, train_eps, val_eps, log: Log) -> ActionCondit
     """The world model on demonstrations and play data; frozen from here on."""
     torch.manual_seed(cfg.wm_seed + 1)
     model = ActionConditionedWorldModel(cfg.wm_config())
-    tr, va = Chunks(train_eps, cfg.wam_config(), model.config), Chunks(val_eps, cfg.wam_config(), model.config)
+    tr, va = rollout.Chunks(train_eps, cfg.wam_config(), model.config), rollout.Chunks(val_eps, cfg.wam_config(), model.config)
     model.set_pose_stats(tr.poses)
     model.to(cfg.device)
     path, wcfg = os.path.join(cfg.out, "world_model.pt"), model.config
-    fit("world_model", model, lambda idx, g: model.loss(tr.wm_batch(idx, wcfg)),
-        lambda idx, g: model.loss(va.wm_batch(idx, wcfg)), len(tr), len(va),
+    fit("world_model", model, lambda idx, g: model.loss(tr.wm_batch(idx, wcfg), g),
+        lambda idx, g: model.loss(va.wm_batch(idx, wcfg), g), len(tr), len(va),
         cfg.wm_steps, cfg.wm_batch, cfg.wm_lr, cfg.val_every, path, cfg.wm_seed, log, {"task": cfg.task})
     return load_model(path, ActionConditionedWorldModel, cfg.device).freeze()
 
@@ -451,18 +402,18 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
     pick = np.random.default_rng([cfg.seed, it]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
     chosen = [resets[i] for i in pick]
-    lam_traj, lam_goal = cfg.lambdas
     t0 = time.time()
     roll = rollout.cross_model_rollout(wam, world_model, chosen, cfg.group_size, cfg.chunks, generator=g,
                                        num_steps=cfg.unipc_steps, shift=cfg.shift, num_probes=cfg.probes,
-                                       lam_traj=lam_traj, lam_goal=lam_goal)
+                                       lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1])
     t1 = time.time()
     adv = reward.group_advantages(reward.suffix_returns(roll.rewards, cfg.gamma))
     stats = fpo_update(wam, roll, adv.reshape(-1), opt, epochs=cfg.epochs, minibatch=cfg.minibatch,
                        clip_eps=cfg.clip_eps, max_grad_norm=cfg.max_grad_norm, max_log_ratio=cfg.max_log_ratio,
                        generator=g, reuse_trunk=reuse_trunk)
     t2 = time.time()
-    extra = {} if roll.sim_success is None else {"sim_success": roll.sim_success.float().mean().item()}
+    extra = {"motion": (roll.actions[..., 1:, :6] - roll.actions[..., :-1, :6]).abs().sum(-1).mean().item()}
+    extra.update({} if roll.sim_success is None else {"sim_success": roll.sim_success.float().mean().item()})
     extra.update({} if on_rollout is None else on_rollout(roll, chosen))
     return {"iteration": it + 1, "r_traj": roll.r_traj.mean().item(), "r_goal": roll.r_goal.mean().item(),
             "reward": roll.rewards.mean().item(), "adv_mean": adv.mean().item(), "adv_std": adv.std().item(),
@@ -573,8 +524,9 @@ STAGES = {
     "play": ("play.npz", ("task", "image_size", "cameras", "play_episodes"), ()),
     "sft": ("sft.pt", ("seed", "latent_size", "wam_width", "wam_depth", "head_width", "head_depth", "sft_steps",
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
-    "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_width", "wm_depth", "wm_steps", "wm_batch",
-                                       "wm_lr", "val_every"), ("demos", "play")),
+    "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
+    "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_patch", "wm_width", "wm_depth",
+                                       "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "resets", "groups", "group_size", "chunks", "gamma", "probes", "clip_eps", "epochs",
                      "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio", "reward", "lam_traj", "lam_goal",
                      "unipc_steps", "shift"), ("sft", "world_model")),
@@ -587,7 +539,7 @@ def stage_key(cfg: Config, stage: str) -> dict:
     """The values of every field that ``stage``'s result depends on, its upstream stages' included."""
     _, own, upstream = STAGES[stage]
     key = {name: getattr(cfg, name) for name in own}
-    for up in upstream:
+    for up in (u for u in upstream if u != "policy" or cfg.policy_episodes):  # no policy data: no SFT upstream
         key.update(stage_key(cfg, up))
     return dict(sorted(key.items()))
 
@@ -690,18 +642,22 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
 
     demos = episodes("demonstrations", "demos", "expert", cfg.demos, DEMO_SEED)
     play = [] if cfg.world_model == "sim" else episodes("play data", "play", "play", cfg.play_episodes, PLAY_SEED)
-    train_eps, test_eps = split(demos)
-    play_train, play_val = split(play)
+    (train_eps, test_eps), (play_train, play_val) = split(demos), split(play)
     print(f"   {len(train_eps)} train / {len(test_eps)} test demonstrations, {len(play)} play episodes "
           f"(expert success {np.mean([e['success'] for e in demos]):.2f})", flush=True)
     sft_path, wm_path = os.path.join(cfg.out, "sft.pt"), os.path.join(cfg.out, "world_model.pt")
     wam = stage("sft", "sft", lambda: train_wam(cfg, train_eps, test_eps, log),
                 lambda: load_model(sft_path, WorldActionModel, cfg.device))
+    policy = [] if not cfg.policy_episodes or cfg.world_model == "sim" else episodes(
+        "policy data", "policy", rollout.wam_policy(wam, cfg.seed, cfg.unipc_steps, cfg.shift), cfg.policy_episodes,
+        POLICY_SEED)
+    policy_train, policy_val = split(policy)
     if cfg.world_model == "sim":
         wm = rollout.SimulatorWorldModel(cfg.task, cfg.latent_size, cfg.views, cfg.image_size, wam.config.chunk,
                                          wam.config.control_hz)
     else:
-        wm = stage("world model", "world_model", lambda: train_world_model(cfg, train_eps + play_train, play_val, log),
+        wm = stage("world model", "world_model", lambda: train_world_model(cfg, train_eps + play_train + policy_train,
+                                                                           play_val + policy_val, log),
                    lambda: load_model(wm_path, ActionConditionedWorldModel, cfg.device).freeze())
     resets = rollout.resets_from(train_eps) if not cfg.resets else rollout.expert_resets(
         cfg.task, cfg.resets, RESET_SEED, cfg.image_size, cfg.views)

@@ -1260,21 +1260,22 @@ def play_policy(env: UR5Sim, rng: np.random.Generator, i: int):
     return perturbed
 
 
-def collect(task: str, count: int, first_seed: int, kind: str, image_size: int = 64, cameras=("front", "wrist"),
+def collect(task: str, count: int, first_seed: int, kind, image_size: int = 64, cameras=("front", "wrist"),
             log=print) -> list:
     """``count`` episodes from seeds ``first_seed``.. of the expert (``kind`` "expert", each stopped at
-    its first success) or of ``play_policy`` ("play", the task's whole time limit), with progress."""
-    if kind not in ("expert", "play"):
-        raise ValueError(f"kind must be 'expert' or 'play', got {kind!r}")
+    its first success), of ``play_policy`` ("play") or of any policy ``kind(env, rng, i)`` makes for
+    episode i (those two: the task's whole time limit), with progress."""
+    if not (kind in ("expert", "play") or callable(kind)):
+        raise ValueError(f"kind must be 'expert', 'play' or a policy factory (env, rng, i) -> policy, got {kind!r}")
     env = UR5Sim(task, image_size=image_size, cameras=cameras)
     rng = np.random.default_rng(first_seed)
-    episodes, start = [], time.time()
+    make = {"expert": lambda env, rng, i: expert_policy(env), "play": play_policy}.get(kind, kind)
+    episodes, start, label = [], time.time(), kind if isinstance(kind, str) else "policy"
     for i in range(count):
-        policy = expert_policy(env) if kind == "expert" else play_policy(env, rng, i)
-        episodes.append(record_episode(env, policy, seed=first_seed + i, stop_on_success=kind == "expert"))
+        episodes.append(record_episode(env, make(env, rng, i), seed=first_seed + i, stop_on_success=kind == "expert"))
         if (i + 1) % max(1, count // 5) == 0 or i + 1 == count:
             el = time.time() - start
-            log(f"  {kind} episodes {i + 1}/{count}  {el:6.1f}s elapsed, ETA {el / (i + 1) * (count - i - 1):6.1f}s")
+            log(f"  {label} episodes {i + 1}/{count}  {el:6.1f}s elapsed, ETA {el / (i + 1) * (count - i - 1):6.1f}s")
     return episodes
 
 

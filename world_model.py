@@ -6,18 +6,23 @@ for Ctrl-World with its interface: it sees the current multi-view frame plus a s
 frames and end-effector poses, and the future ``tool0`` poses and gripper commands at its own
 rate (not the WAM's joint targets: converting is T_a's job, in rollout.py).
 
-Deterministic, by choice. The consequence video is only ever used through a pixel distance to a
-single imagined video and a goal image; a generative model would add its own sampling noise to
-every reward, and the simulator it stands in for is deterministic given the commands, so the
-conditional mean is the right target and a regression model trains in minutes on a CPU. (A
-generative model fits the same interface: ``predict`` takes a ``generator`` for that reason; this
-one ignores it.) It predicts each frame as a change of the current frame (zero-initialised, so an
+Two ways to train the same network (``WMConfig.generative``):
+
+- regression: the conditional mean of the future frames, in one call. Where the inputs fit several
+  futures (the gripper pushes the lid, or passes just above it) the mean blends them into a ghost.
+- generative: conditional flow matching over the future frames (tau = 0 noise, 1 data, as
+  everywhere here): the network also sees the noisy future z_tau and tau, predicts the clean
+  frames, and ``predict`` integrates the flow with UniPC in ``sample_steps`` steps from noise drawn
+  with the caller's ``generator``, so a sample commits to one future. One step gives the
+  prediction from pure noise, the regression's mean again.
+
+Either way each frame is predicted as a change of the current frame (zero-initialised, so an
 untrained model is the copy-the-last-frame baseline that a trained one must beat).
 
-Tokens: one per (view, patch), holding that patch in the history and current frames, and one per
-pose (history, then future), in a pre-norm transformer; each patch token reads out its patch in
-all T_w future frames. Poses are ``[..., 7]`` = position (m) + rotation vector + gripper in [0, 1];
-inside, the rotation becomes the continuous 6-d form (two matrix columns).
+Tokens: one per (view, patch), holding that patch in the history and current frames (and in the
+noisy future), and one per pose (history, then future), in a pre-norm transformer; each patch token
+reads out its patch in all T_w future frames. Poses are ``[..., 7]`` = position (m) + rotation
+vector + gripper in [0, 1]; inside, the rotation becomes the continuous 6-d form (two matrix columns).
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import unipc
 
 CHANGE_WEIGHT = 10.0  # extra loss weight of a pixel per unit of change (normalised units), see loss
 
@@ -47,9 +53,13 @@ class WMConfig:
     width: int = 128
     depth: int = 4
     heads: int = 4
+    generative: bool = False  # flow matching over the future frames instead of regression (module docstring)
+    sample_steps: int = 4  # UniPC steps of a generative model's predict
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
+        if self.sample_steps < 1:
+            raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
         if self.image_size % self.patch:
             raise ValueError(f"image_size {self.image_size} must be a multiple of patch {self.patch}")
         if self.width % self.heads:
@@ -86,6 +96,9 @@ class ActionConditionedWorldModel(nn.Module):
         self.register_buffer("pos_mean", torch.zeros(3))
         self.register_buffer("pos_std", torch.ones(3))
         self.patch_in = nn.Linear((1 + cfg.history_frames) * 3 * p * p, cfg.width)
+        if cfg.generative:
+            self.noisy_in = nn.Linear(cfg.frames * 3 * p * p, cfg.width)
+            self.time = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
         self.pose_in = nn.Linear(10, cfg.width)
         self.pos_emb = nn.Parameter(0.02 * torch.randn(self.n_patch + n_pose, cfg.width))
         layer = nn.TransformerEncoderLayer(cfg.width, cfg.heads, 4 * cfg.width, dropout=0.0, activation="gelu",
@@ -144,16 +157,26 @@ class ActionConditionedWorldModel(nn.Module):
             raise ValueError(f"{name} contains NaN or Inf")
         return torch.cat([(p[..., :3] - self.pos_mean) / self.pos_std, _rotvec_to_6d(p[..., 3:6]), p[..., 6:]], -1)
 
-    def _forward(self, images, poses_history, poses_future) -> torch.Tensor:
-        """Normalised predicted frames ``[B, T_w, V, 3, S, S]`` in [-1, 1]."""
+    def _forward(self, images, poses_history, poses_future, z=None, tau=None) -> torch.Tensor:
+        """Normalised predicted (clean) frames ``[B, T_w, V, 3, S, S]`` in [-1, 1]; a generative
+        model also takes the noisy future ``z`` (same layout) at flow time ``tau [B]``."""
         cfg = self.config
         x = self._frames(images)
         B, Th, V, C, S, _ = x.shape
         p, n = cfg.patch, cfg.image_size // cfg.patch
         poses = torch.cat([self._poses(poses_history, cfg.history_poses, "poses_history", B),
                            self._poses(poses_future, cfg.future_poses, "poses_future", B)], 1)
-        patches = x.reshape(B, Th, V, C, n, p, n, p).permute(0, 2, 4, 6, 1, 3, 5, 7).reshape(B, V * n * n, -1)
-        h = torch.cat([self.patch_in(patches), self.pose_in(poses)], 1) + self.pos_emb
+
+        def tokens(frames):  # [B, T, V, C, S, S] -> one token per (view, patch) through time
+            return frames.reshape(B, -1, V, C, n, p, n, p).permute(0, 2, 4, 6, 1, 3, 5, 7).reshape(B, V * n * n, -1)
+
+        patch = self.patch_in(tokens(x))
+        if cfg.generative:
+            half = cfg.width // 2
+            freqs = torch.exp(-np.log(1000.0) * torch.arange(half, device=x.device) / half)
+            ang = 1000.0 * tau.float()[:, None] * freqs
+            patch = patch + self.noisy_in(tokens(z)) + self.time(torch.cat([ang.sin(), ang.cos()], -1))[:, None]
+        h = torch.cat([patch, self.pose_in(poses)], 1) + self.pos_emb
         h = self.norm(self.blocks(h))[:, : self.n_patch]
         delta = self.out(h).reshape(B, V, n, n, cfg.frames, C, p, p).permute(0, 4, 1, 5, 2, 6, 3, 7)
         return (x[:, -1:] + delta.reshape(B, cfg.frames, V, C, S, S)).clamp(-1.0, 1.0)
@@ -163,19 +186,38 @@ class ActionConditionedWorldModel(nn.Module):
         ``frame_times()``, from ``images`` = frames ``[B, 1 + history_frames, V, 3, H, W]`` on
         [0, 255] (oldest first, the current observation last), ``poses_history [B, history_poses,
         7]`` (oldest first, the current pose last) and the commanded ``poses_future [B, frames *
-        pose_hz / frame_hz, 7]`` at 1/pose_hz, 2/pose_hz, ... s. ``generator`` is unused: the
-        model is deterministic (module docstring)."""
+        pose_hz / frame_hz, 7]`` at 1/pose_hz, 2/pose_hz, ... s. A generative model draws its noise
+        with ``generator`` (on the CPU), a regression model ignores it."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.training):
-            return (self._forward(images, poses_history, poses_future) + 1.0) * 127.5
+            if not self.config.generative:
+                return (self._forward(images, poses_history, poses_future) + 1.0) * 127.5
+            B, cfg = len(images), self.config
+            shape = (B, cfg.frames, len(cfg.cameras), 3, cfg.image_size, cfg.image_size)
+            noise = torch.randn(B, int(np.prod(shape[1:])), generator=generator).to(self.device)
 
-    def loss(self, batch: dict) -> torch.Tensor:
+            def velocity(z, tau):  # x-prediction, as the WAM's video stream (1 - tau clipped at 0.05)
+                x0 = self._forward(images, poses_history, poses_future, z.reshape(shape), tau).reshape(B, -1)
+                return (x0 - z) / (1.0 - tau[:, None]).clamp_min(0.05)
+
+            z = unipc.unipc_sample(velocity, noise, unipc.time_grid(cfg.sample_steps))
+            return (z.reshape(shape).clamp(-1.0, 1.0) + 1.0) * 127.5
+
+    def loss(self, batch: dict, generator=None) -> torch.Tensor:
         """Squared error of the predicted frames against ``batch["target"] [B, T_w, V, 3, S, S]`` on
         [0, 255], in normalised units, weighted by 1 + CHANGE_WEIGHT * |target - current frame|;
-        ``batch`` also holds ``images``, ``poses_history``, ``poses_future`` as for ``predict``."""
-        pred = self._forward(batch["images"], batch["poses_history"], batch["poses_future"])
+        ``batch`` also holds ``images``, ``poses_history``, ``poses_future`` as for ``predict``. A
+        generative model predicts the clean frames from z_tau = tau x + (1 - tau) eps, tau ~ U(0, 1)
+        (the flow-matching loss in x-prediction form, drawn with ``generator``)."""
         target = self._normalise(batch["target"])
-        if target.shape != pred.shape:
+        want = (len(target), self.config.frames, len(self.config.cameras), 3, self.config.image_size, self.config.image_size)
+        if target.shape != want:
             raise ValueError(f"target must be [B, {self.config.frames}, V, 3, H, W], got {tuple(batch['target'].shape)}")
+        z = tau = None
+        if self.config.generative:
+            tau = torch.rand(len(target), generator=generator).to(self.device)
+            eps = torch.randn(target.shape, generator=generator).to(self.device)
+            z = tau.view(-1, 1, 1, 1, 1, 1) * target + (1 - tau.view(-1, 1, 1, 1, 1, 1)) * eps
+        pred = self._forward(batch["images"], batch["poses_history"], batch["poses_future"], z, tau)
         # Pixels that change (the arm, the lid) are few; weighting them keeps the model from
         # learning a sharp static table and a vanishing arm.
         change = (target - self._frames(batch["images"])[:, -1:]).abs().mean(-3, keepdim=True)

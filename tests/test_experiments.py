@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import experiments
+import rollout
 import train
 from test_train import MICRO, fake_episode
 from wam import WAMConfig
@@ -18,12 +19,12 @@ def test_psnr_table_against_the_copy_baseline():
     for ep in eps:
         ep["images"] = ep["images"] * 20  # every frame differs from the last by 20 levels: all pixels change
     wm = ActionConditionedWorldModel(train.Config(latent_size=16).wm_config())  # zero-initialised: copies the frame
-    res = experiments.psnr_table(wm, train.Chunks(eps, WAMConfig(), WMConfig(image_size=16)))
+    res = experiments.psnr_table(wm, rollout.Chunks(eps, WAMConfig(), WMConfig(image_size=16)))
     assert res["changed_fraction"] == 1.0
     assert res["psnr_model"] == pytest.approx(res["psnr_copy_last"]) == pytest.approx(res["psnr_model_changed"])
     for ep in eps:
         ep["images"] = np.full_like(ep["images"], 7)
-    res = experiments.psnr_table(wm, train.Chunks(eps, WAMConfig(), WMConfig(image_size=16)))
+    res = experiments.psnr_table(wm, rollout.Chunks(eps, WAMConfig(), WMConfig(image_size=16)))
     assert res["psnr_copy_last"] == float("inf") and res["psnr_model"] > 100  # float rounding of the [-1, 1] scale
     assert res["changed_fraction"] == 0 and res["psnr_model_changed"] is None
 
@@ -58,10 +59,12 @@ def test_q3_and_q4_write_their_files(micro_run):
         assert os.path.exists(os.path.join(micro_run, name))
 
 
-def test_fidelity_and_gap_pictures(micro_run):
-    res = experiments.fidelity(micro_run)
-    assert res["clips"] > 0 and res["psnr_model"] > 0
+def test_fidelity_and_gap_pictures(micro_run, tmp_path):
+    res = experiments.world_models([micro_run], str(tmp_path / "wm.json"), groups=2, group_size=2)["models"][micro_run]
+    assert res["clips"] > 0 and res["psnr_model"] > 0 and res["train_s"] > 0
     assert json.load(open(os.path.join(micro_run, "fidelity.json"))) == json.loads(json.dumps(res))
+    for policy in ("sft", "rl"):
+        assert 0 <= res[policy]["true_success"] <= 1 and set(res[policy]["reward"]) == {"traj", "goal", "combined"}
     paths = experiments.gap(micro_run, "rl.pt", episodes=1)
     assert paths and all(os.path.getsize(p) > 0 and os.path.basename(p).startswith("rl_ep0_chunk") for p in paths)
 

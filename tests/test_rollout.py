@@ -184,3 +184,26 @@ def test_the_simulator_as_world_model_reports_true_success():
         video, _ = history.predict(torch.stack([chunk, still]))
         history.advance(video, None)
     assert history.success.tolist() == [True, False]
+
+
+def test_chunks_index_frames_actions_and_poses():
+    eps = [fake_episode(12, 0, V=2), fake_episode(9, 1, V=2)]
+    data = rollout.Chunks(eps, WAMConfig(), WMConfig(image_size=16))
+    assert len(data) == 21
+    idx = np.array([0, 10, 12, 20])  # episode 0 at t = 0 and 10, episode 1 at t = 0 and 8
+    b = data.wam_batch(idx, [2, 4, 6, 8])
+    assert b["video"].shape == (4, 5, 2, 3, 16, 16)
+    assert b["video"][:, :, 0, 0, 0, 0].tolist() == [[0, 2, 4, 6, 8], [10, 12, 12, 12, 12], [0, 2, 4, 6, 8],
+                                                     [8, 9, 9, 9, 9]]
+    assert torch.allclose(b["actions"][1, :2], torch.as_tensor(eps[0]["actions"][10:12], dtype=torch.float32))
+    assert torch.allclose(b["actions"][1, 2:], torch.as_tensor(eps[0]["actions"][11], dtype=torch.float32).expand(6, 7))
+    wm = WMConfig(image_size=16)
+    w = data.wm_batch(idx, wm)
+    assert w["images"][:, :, 0, 0, 0, 0].tolist() == [[0, 0], [9, 10], [0, 0], [7, 8]]
+    assert w["target"][:, :, 0, 0, 0, 0].tolist()[1] == [11, 12, 12, 12, 12, 12, 12, 12]
+    stream = rollout.episode_poses(eps[0], 10, 20)
+    assert stream.shape == (25, 7)
+    assert torch.allclose(w["poses_history"][1], torch.as_tensor(stream[17:21], dtype=torch.float32))
+    assert torch.allclose(w["poses_future"][1, :4], torch.as_tensor(stream[21:25], dtype=torch.float32))
+    assert torch.allclose(w["poses_future"][1, 4:], torch.as_tensor(stream[24], dtype=torch.float32).expand(12, 7))
+    assert torch.allclose(w["poses_history"][0], torch.as_tensor(stream[0], dtype=torch.float32).expand(4, 7))

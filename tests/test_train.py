@@ -10,8 +10,8 @@ import torch
 import rollout
 import train
 import ur5
-from wam import WAMConfig, WorldActionModel
-from world_model import ActionConditionedWorldModel, WMConfig
+from wam import WorldActionModel
+from world_model import ActionConditionedWorldModel
 
 MICRO = replace(train.Config(), demos=5, play_episodes=5, latent_size=16, wam_width=32, wam_depth=1, head_width=32,
                 head_depth=1, sft_steps=2, sft_batch=4, val_every=2, wm_width=32, wm_depth=1, wm_steps=2, wm_batch=4,
@@ -28,29 +28,6 @@ def fake_episode(T=12, seed=0, V=len(MICRO.views)):
     joints = np.vstack([ur5.HOME, q])
     return {"images": images, "actions": actions, "joints": joints, "gripper": np.append(0.0, actions[:, 6]),
             "tcp": ur5.tcp_pose(joints), "instruction": "close the laptop", "success": True}
-
-
-def test_chunks_index_frames_actions_and_poses():
-    eps = [fake_episode(12, 0, V=2), fake_episode(9, 1, V=2)]
-    data = train.Chunks(eps, WAMConfig(), WMConfig(image_size=16))
-    assert len(data) == 21
-    idx = np.array([0, 10, 12, 20])  # episode 0 at t = 0 and 10, episode 1 at t = 0 and 8
-    b = data.wam_batch(idx, [2, 4, 6, 8])
-    assert b["video"].shape == (4, 5, 2, 3, 16, 16)
-    assert b["video"][:, :, 0, 0, 0, 0].tolist() == [[0, 2, 4, 6, 8], [10, 12, 12, 12, 12], [0, 2, 4, 6, 8],
-                                                     [8, 9, 9, 9, 9]]
-    assert torch.allclose(b["actions"][1, :2], torch.as_tensor(eps[0]["actions"][10:12], dtype=torch.float32))
-    assert torch.allclose(b["actions"][1, 2:], torch.as_tensor(eps[0]["actions"][11], dtype=torch.float32).expand(6, 7))
-    wm = ActionConditionedWorldModel(train.Config(latent_size=16).wm_config()).config
-    w = data.wm_batch(idx, wm)
-    assert w["images"][:, :, 0, 0, 0, 0].tolist() == [[0, 0], [9, 10], [0, 0], [7, 8]]
-    assert w["target"][:, :, 0, 0, 0, 0].tolist()[1] == [11, 12, 12, 12, 12, 12, 12, 12]
-    stream = rollout.episode_poses(eps[0], 10, 20)
-    assert stream.shape == (25, 7)
-    assert torch.allclose(w["poses_history"][1], torch.as_tensor(stream[17:21], dtype=torch.float32))
-    assert torch.allclose(w["poses_future"][1, :4], torch.as_tensor(stream[21:25], dtype=torch.float32))
-    assert torch.allclose(w["poses_future"][1, 4:], torch.as_tensor(stream[24], dtype=torch.float32).expand(12, 7))
-    assert torch.allclose(w["poses_history"][0], torch.as_tensor(stream[0], dtype=torch.float32).expand(4, 7))
 
 
 def test_split_is_four_to_one_by_episode():
@@ -320,7 +297,7 @@ def test_device_auto_and_missing_cuda():
     assert train.resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
     assert train.resolve_device("cpu") == torch.device("cpu")
     if not torch.cuda.is_available():
-        with pytest.raises(ValueError, match="--device must be a device this machine has"):
+        with pytest.raises(ValueError, match="--device must be auto, cpu, or cuda / cuda:N where torch sees"):
             train.resolve_device("cuda")
 
 
@@ -349,3 +326,14 @@ def test_rl_with_the_simulator_as_world_model_logs_true_success(tmp_path):
     rows = [r for r in map(json.loads, open(tmp_path / "metrics.jsonl")) if r["stage"] == "rl"]
     assert [r["iteration"] for r in rows] == [1, 2] and all(0 <= r["sim_success"] <= 1 for r in rows)
     assert not (tmp_path / "world_model.pt").exists() and not (tmp_path / "play.npz").exists()
+
+
+def test_the_sft_policy_executions_join_the_world_model_data(tmp_path):
+    train.run(replace(MICRO, out=str(tmp_path), policy_episodes=5, wm_sample_steps=2, wm_patch=4))
+    episodes = ur5.load_episodes(str(tmp_path / "policy.npz"))
+    assert len(episodes) == 5 and [e["seed"] for e in episodes] == list(range(train.POLICY_SEED, train.POLICY_SEED + 5))
+    assert all(len(e["actions"]) == ur5.CHUNK * 10 for e in episodes)  # the whole time limit, not stopped at success
+    stages = json.load(open(tmp_path / "stages.json"))
+    assert stages["world_model"]["seed"] == MICRO.seed and stages["world_model"]["policy_episodes"] == 5
+    wm = train.load_model(str(tmp_path / "world_model.pt"), ActionConditionedWorldModel)
+    assert wm.config.generative and wm.config.sample_steps == 2 and wm.config.patch == 4

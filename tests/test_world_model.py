@@ -90,3 +90,51 @@ def test_bad_input():
         model.loss(dict(images=frames, poses_history=ph, poses_future=pf, target=torch.zeros(2, 7, 2, 3, 16, 16)))
     with pytest.raises(ValueError, match="pose_hz"):
         WMConfig(frames=3, pose_hz=15.0)
+
+
+GEN = WMConfig(image_size=16, patch=4, width=32, depth=1, heads=2, generative=True, sample_steps=3)
+
+
+def generative(seed=0):
+    torch.manual_seed(seed)
+    model = ActionConditionedWorldModel(GEN)
+    with torch.no_grad():
+        model.out.weight.normal_(0, 0.05)
+    return model.freeze()
+
+
+def test_untrained_generative_model_is_the_copy_last_frame_baseline_whatever_the_noise():
+    model = ActionConditionedWorldModel(GEN)
+    frames, ph, pf = inputs()
+    for seed in (0, 1):
+        video = model.predict(frames, ph, pf, torch.Generator().manual_seed(seed))
+        assert torch.allclose(video, frames[:, -1:].expand_as(video), atol=1e-3)
+
+
+def test_generative_samples_follow_the_generator_and_one_step_is_the_mean_prediction():
+    model = generative()
+    frames, ph, pf = inputs()
+    a, b, c = (model.predict(frames, ph, pf, torch.Generator().manual_seed(s)) for s in (0, 0, 1))
+    assert torch.equal(a, b) and (a - c).abs().max() > 1e-2
+    assert a.min() >= 0 and a.max() <= 255
+    # One step from noise is the clean-frame prediction at tau = tau_min: the regression's mean.
+    model.config.sample_steps = 1
+    noise = torch.randn(2, 8 * 2 * 3 * 16 * 16, generator=torch.Generator().manual_seed(5))
+    x0 = model._forward(frames, ph, pf, noise.reshape(2, 8, 2, 3, 16, 16), torch.full((2,), 1e-3))
+    assert torch.allclose(model.predict(frames, ph, pf, torch.Generator().manual_seed(5)), (x0 + 1) * 127.5, atol=1e-3)
+
+
+def test_a_regression_model_ignores_the_generator_and_a_generative_one_trains():
+    model = trained_a_little().freeze()
+    frames, ph, pf = inputs()
+    assert torch.equal(model.predict(frames, ph, pf, torch.Generator().manual_seed(0)), model.predict(frames, ph, pf))
+    gen = ActionConditionedWorldModel(GEN)
+    target = torch.rand(4, 8, 2, 3, 16, 16, generator=torch.Generator().manual_seed(9)) * 255
+    frames, ph, pf = inputs(B=4)
+    batch = dict(images=frames, poses_history=ph, poses_future=pf, target=target)
+    loss = gen.loss(batch, torch.Generator().manual_seed(3))
+    assert torch.equal(loss, gen.loss(batch, torch.Generator().manual_seed(3)))  # the same noise, the same loss
+    opt = torch.optim.Adam(gen.parameters(), lr=1e-3)
+    loss.backward()
+    opt.step()
+    assert gen.loss(batch, torch.Generator().manual_seed(3)).item() < loss.item()
