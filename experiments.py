@@ -188,7 +188,7 @@ def held_out_resets(task: str, count: int, first_seed: int, image_size: int, cam
     """Reset states of UR5Sim seeds first_seed.. (never used for training); with ``goals`` the goal
     image is the final frame of the expert from that state (privileged, simulator only)."""
     if goals:
-        return rollout.expert_resets(task, count, first_seed, image_size, cameras)
+        return rollout.resets_from(rollout.expert_episodes(task, count, first_seed, image_size, cameras))
     env, out = ur5.UR5Sim(task, image_size=image_size, cameras=cameras), []
     for s in range(first_seed, first_seed + count):
         obs = env.reset(s)
@@ -573,13 +573,15 @@ def reward_truth(run: str, groups: int = 16, group_size: int = 16, chunks: int |
     with the learned world model as W, and the AUROC of each term's return (the trajectory term,
     the goal term, the combined reward of the run's lambdas) against true success. With the
     simulator the truth is its ``success()`` during the rollout; with the learned model it is the
-    simulator executing the same actions open loop from the same state."""
+    simulator executing the same actions open loop from the same state. ``learned_model_goal``
+    scores the learned model's rollouts against goal images the model predicts itself from the
+    expert's actions (``rollout.model_goals``) instead of the expert's real final frames."""
     cfg, wm, _ = load_run(run)
     wam = train.load_model(os.path.join(run, policy), WorldActionModel, cfg.device).eval()
-    N = chunks or cfg.chunks
-    resets = held_out_resets(cfg.task, groups, cfg.eval_first_seed + 800_000, cfg.image_size, cfg.views)
-    oracle = rollout.SimulatorWorldModel(cfg.task, cfg.latent_size, cfg.views, cfg.image_size, wam.config.chunk,
-                                         wam.config.control_hz)
+    N, hz = chunks or cfg.chunks, wam.config.control_hz
+    episodes = rollout.expert_episodes(cfg.task, groups, cfg.eval_first_seed + 800_000, cfg.image_size, cfg.views)
+    resets = rollout.resets_from(episodes)
+    oracle = rollout.SimulatorWorldModel(cfg.task, cfg.latent_size, cfg.views, cfg.image_size, wam.config.chunk, hz)
     out = {"groups": groups, "group_size": group_size, "chunks": N, "policy": policy, "lam_traj": cfg.lam_traj,
            "lam_goal": cfg.lam_goal, "gamma": cfg.gamma}
     for name, world in (("sim", oracle), ("learned", wm)):
@@ -587,12 +589,19 @@ def reward_truth(run: str, groups: int = 16, group_size: int = 16, chunks: int |
                                            num_steps=cfg.unipc_steps, shift=cfg.shift)
         truth = (roll.sim_success.numpy() if roll.sim_success is not None
                  else sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size))
-        res = out[name] = {"success_rate": float(truth.mean()), "truth": truth.tolist(), **rank_terms(roll, truth, cfg)}
-        print(f"[reward] {name:7s} true success {res['success_rate']:.2f}; AUROC within groups (groups with both "
-              f"outcomes) traj {res['traj']['auroc_within_groups']:.3f}, goal {res['goal']['auroc_within_groups']:.3f}, "
-              f"combined {res['combined']['auroc_within_groups']:.3f} ({res['combined']['groups_with_both']}/{groups}); "
-              f"pooled traj {res['traj']['auroc_pooled']:.3f}, goal {res['goal']['auroc_pooled']:.3f}, "
-              f"combined {res['combined']['auroc_pooled']:.3f}", flush=True)
+        variants = {name: roll}
+        if name == "learned":
+            goals = rollout.as_video(np.stack(rollout.model_goals(wm, episodes, hz, torch.Generator().manual_seed(4))))
+            final = roll.video_w[:, :, -1, -1].float()
+            r_goal = reward.goal_reward(final, world.resize(goals[:, 0])[:, None].expand(-1, group_size, -1, -1, -1, -1))
+            variants["learned_model_goal"] = replace(roll, r_goal=r_goal)
+        for key, r in variants.items():
+            res = out[key] = {"success_rate": float(truth.mean()), "truth": truth.tolist(), **rank_terms(r, truth, cfg)}
+            print(f"[reward] {key:18s} true success {res['success_rate']:.2f}; AUROC within groups (groups with both "
+                  f"outcomes) traj {res['traj']['auroc_within_groups']:.3f}, goal {res['goal']['auroc_within_groups']:.3f}, "
+                  f"combined {res['combined']['auroc_within_groups']:.3f} ({res['combined']['groups_with_both']}/{groups}); "
+                  f"pooled traj {res['traj']['auroc_pooled']:.3f}, goal {res['goal']['auroc_pooled']:.3f}, "
+                  f"combined {res['combined']['auroc_pooled']:.3f}", flush=True)
     return out
 
 

@@ -60,11 +60,27 @@ def wam_policy(wam, seed: int, num_steps: int = UNIPC_STEPS, shift: float = FLOW
     return make
 
 
-def expert_resets(task: str, count: int, first_seed: int, image_size: int, cameras) -> list:
-    """D_reset from simulator states: seeds first_seed.., each with the final frame of the
-    scripted expert from that state as its goal image (privileged: the simulator only)."""
+def expert_episodes(task: str, count: int, first_seed: int, image_size: int, cameras) -> list:
+    """The scripted expert from simulator seeds first_seed.. (privileged: the simulator only), so that
+    ``resets_from`` gives reset states with the expert's final frame as their goal image."""
     env = ur5.UR5Sim(task, image_size=image_size, cameras=cameras)
-    return resets_from([ur5.record_episode(env, ur5.expert_policy(env), seed=s) for s in range(first_seed, first_seed + count)])
+    return [ur5.record_episode(env, ur5.expert_policy(env), seed=s) for s in range(first_seed, first_seed + count)]
+
+
+@torch.no_grad()
+def model_goals(world_model, episodes: list, control_hz: float, generator=None) -> list:
+    """Goal images the world model imagines itself: its closed-loop prediction of each episode's own
+    actions from the episode's first frame, the last frame uint8 ``[V, S, S, 3]``. A goal term
+    against these carries the model's errors on both sides (``eq:goal_reward``)."""
+    goals = []
+    for ep in episodes:
+        history = WorldModelHistory(world_model, ep["images"][:1], np.append(ep["tcp"][0], ep["gripper"][0])[None],
+                                    control_hz, generator)
+        for chunk in torch.as_tensor(ep["actions"]).split(ur5.CHUNK):
+            video, future = history.predict(chunk[None])
+            history.advance(video, future)
+        goals.append(ext_obs(video)[0])
+    return goals
 
 
 @dataclass

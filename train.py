@@ -108,6 +108,8 @@ class Config:
     iterations: int = _f(16, "RL iterations (rollout + update)", AT_LEAST_1)
     resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
                      "the expert's final frame as goal)", AT_LEAST_0)
+    goal_image: str = _f("frame", "I_g*: the reset's final expert frame, or (learned world model) model: the world "
+                         "model's own prediction of that episode's actions", one_of("frame", "model"))
     groups: int = _f(8, "B: groups (reset states) per iteration", AT_LEAST_1)
     group_size: int = _f(16, "G: trajectories per group", (lambda v: v >= 2, ">= 2 (one has no relative advantage)"))
     chunks: int = _f(5, "N: chunks per trajectory", AT_LEAST_1)
@@ -527,9 +529,9 @@ STAGES = {
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_patch", "wm_width", "wm_depth",
                                        "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
-    "rl": ("rl.pt", ("world_model", "resets", "groups", "group_size", "chunks", "gamma", "probes", "clip_eps", "epochs",
-                     "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio", "reward", "lam_traj", "lam_goal",
-                     "unipc_steps", "shift"), ("sft", "world_model")),
+    "rl": ("rl.pt", ("world_model", "resets", "goal_image", "groups", "group_size", "chunks", "gamma", "probes",
+                     "clip_eps", "epochs", "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio", "reward", "lam_traj",
+                     "lam_goal", "unipc_steps", "shift"), ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file
 RUN_FILES = ("config.json", MANIFEST, "metrics.jsonl", "summary.json") + tuple(f for f, _, _ in STAGES.values())
@@ -659,8 +661,12 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
         wm = stage("world model", "world_model", lambda: train_world_model(cfg, train_eps + play_train + policy_train,
                                                                            play_val + policy_val, log),
                    lambda: load_model(wm_path, ActionConditionedWorldModel, cfg.device).freeze())
-    resets = rollout.resets_from(train_eps) if not cfg.resets else rollout.expert_resets(
-        cfg.task, cfg.resets, RESET_SEED, cfg.image_size, cfg.views)
+    reset_eps = train_eps if not cfg.resets else rollout.expert_episodes(cfg.task, cfg.resets, RESET_SEED, cfg.image_size,
+                                                                         cfg.views)
+    resets = rollout.resets_from(reset_eps)
+    if cfg.goal_image == "model" and cfg.world_model == "learned":
+        goals = rollout.model_goals(wm, reset_eps, wam.config.control_hz, torch.Generator().manual_seed(cfg.wm_seed))
+        resets = [replace(r, goal=g) for r, g in zip(resets, goals)]
     rl_wam = stage("rl", "rl", lambda: rl_stage(cfg, load_model(sft_path, WorldActionModel, cfg.device), wm, resets,
                                                log, resume))
     results = {}

@@ -112,7 +112,7 @@ def test_a_torn_metrics_line_is_completed_and_skipped(tmp_path, capsys):
 
 def test_reward_truth_ranks_each_term_against_the_simulator(micro_run):
     res = experiments.reward_truth(micro_run, groups=2, group_size=3, chunks=1)
-    for world in ("sim", "learned"):
+    for world in ("sim", "learned", "learned_model_goal"):
         r = res[world]
         assert np.array(r["truth"]).shape == (2, 3)
         for term in ("traj", "goal", "combined"):

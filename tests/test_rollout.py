@@ -207,3 +207,17 @@ def test_chunks_index_frames_actions_and_poses():
     assert torch.allclose(w["poses_future"][1, :4], torch.as_tensor(stream[21:25], dtype=torch.float32))
     assert torch.allclose(w["poses_future"][1, 4:], torch.as_tensor(stream[24], dtype=torch.float32).expand(12, 7))
     assert torch.allclose(w["poses_history"][0], torch.as_tensor(stream[0], dtype=torch.float32).expand(4, 7))
+
+
+def test_model_goals_are_the_world_models_own_prediction_of_the_episode():
+    _, wm = models()
+    eps = [fake_episode(16, s, V=2) for s in range(2)]
+    eps[0]["images"] = np.random.default_rng(0).integers(0, 256, eps[0]["images"].shape, dtype=np.uint8)
+    goals = rollout.model_goals(wm, eps, 10.0)
+    assert len(goals) == 2 and goals[0].shape == (2, 16, 16, 3) and goals[0].dtype == np.uint8
+    history = rollout.WorldModelHistory(wm, eps[0]["images"][:1], np.append(eps[0]["tcp"][0], eps[0]["gripper"][0])[None], 10.0)
+    for chunk in torch.as_tensor(eps[0]["actions"]).split(8):
+        video, future = history.predict(chunk[None])
+        history.advance(video, future)
+    assert np.array_equal(goals[0], rollout.ext_obs(video)[0])
+    assert not np.array_equal(goals[0], eps[0]["images"][-1])  # the model's goal, not the recorded frame

@@ -337,3 +337,12 @@ def test_the_sft_policy_executions_join_the_world_model_data(tmp_path):
     assert stages["world_model"]["seed"] == MICRO.seed and stages["world_model"]["policy_episodes"] == 5
     wm = train.load_model(str(tmp_path / "world_model.pt"), ActionConditionedWorldModel)
     assert wm.config.generative and wm.config.sample_steps == 2 and wm.config.patch == 4
+
+
+def test_goal_images_from_the_world_models_own_prediction(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(train.rollout, "model_goals", lambda *a, **k: seen.append(a) or [np.full_like(
+        e["images"][0], 9) for e in a[1]])
+    train.run(replace(MICRO, out=str(tmp_path), goal_image="model"))
+    assert len(seen) == 1 and len(seen[0][1]) == 4  # one goal per training demonstration (4:1 of 5)
+    assert json.load(open(tmp_path / "stages.json"))["rl"]["goal_image"] == "model"
