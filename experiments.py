@@ -420,18 +420,19 @@ def pooled(per_seed: dict) -> dict:
             "median_control_steps": float(np.median(steps)) if steps else None}
 
 
-def q2(cfg: train.Config, seeds: list, out: str, results: str) -> dict:
+def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | None = None) -> dict:
     """Q2, Tables I and II, three arms on the same held-out seeds: SFT, RL with the learned world
     model, RL with the simulator as world model (the same RL settings), and the action-only flow
     policy trained on the same demonstrations; one run directory per arm and training seed (runs
     after the first share its demonstrations, play data and world model, as a pretrained world
-    model is shared). Per-trial outcomes go to ``results`` (``results/q2_<task>.json``)."""
+    model is shared; the first may start from ``init_from``'s matching stages). Per-trial outcomes
+    go to ``results`` (``results/q2_<task>.json``)."""
     arms, first = {"sft": {}, "rl_learned": {}, "rl_sim": {}, "action_only": {}}, os.path.join(out, f"seed{seeds[0]}")
     keep = ("outcomes", "control_steps")
     for s in seeds:
         learned = os.path.join(out, f"seed{s}")
         res = train.run(replace(cfg, seed=s, out=learned, world_model="learned"), resume=True,
-                        init_from=first if s != seeds[0] else None)["eval"]
+                        init_from=first if s != seeds[0] else init_from)["eval"]
         sim = train.run(replace(cfg, seed=s, out=learned + "_sim", world_model="sim"), resume=True, init_from=learned)
         base = train.Config(**json.load(open(os.path.join(learned, "config.json"))))
         if not os.path.exists(os.path.join(learned, "action_only.pt")):
@@ -468,10 +469,10 @@ def q2_table(summary: dict) -> str:
 # ------------------------------------------------------------------------------------ Q3
 
 
-def q3(run: str, rewards=("traj", "goal")) -> dict:
+def q3(run: str, rewards=("combined", "traj", "goal")) -> dict:
     """Q3, Fig. fig:reward_ablation: RL from the same SFT model, world model, sampler, FPO and
-    budget as ``run`` (whose own RL used ``run``'s reward), varying only the reward composition.
-    Every run's curves include the classifier's model-space success."""
+    budget as ``run``, varying only the reward composition (each in ``run/q3_<reward>``). Every
+    run's curves include the classifier's model-space success."""
     cfg, wm, train_eps = load_run(run)
     clf, _ = classifier(run)
 
@@ -479,7 +480,7 @@ def q3(run: str, rewards=("traj", "goal")) -> dict:
         return {"model_success": model_success(clf, roll, resets).mean().item()}
 
     curves, finals = {}, {}
-    for r in (cfg.reward, *rewards):
+    for r in rewards:
         sub = replace(cfg, reward=r, out=os.path.join(run, f"q3_{r}"))
         os.makedirs(sub.out, exist_ok=True)
         wam = train.rl_stage(sub, train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device), wm,
@@ -610,14 +611,14 @@ def gather(runs: list, out: str) -> dict:
     first, its RL curve (reward, true success with the simulator as W, clip fraction, approx KL)
     and the per-trial outcomes of its evaluations."""
     base, rows = None, []
-    for run in runs:
-        cfg = json.load(open(os.path.join(run, "config.json")))
+    for run in runs:  # a field a run's config lacks came later, at the default it had then: today's
+        cfg = {**asdict(train.Config()), **json.load(open(os.path.join(run, "config.json")))}
         base = base or cfg
         curve = read_metrics(os.path.join(run, "metrics.jsonl"), "rl")
         last = {r["iteration"]: r for r in curve}  # a resumed run may repeat an iteration
         evals = json.load(open(os.path.join(run, "summary.json")))["eval"]
         rows.append({"run": run, "settings": {k: v for k, v in cfg.items() if v != base[k] and k != "out"},
-                     "config": cfg, "curve": [{k: last[i].get(k) for k in ("iteration", "reward", "r_traj", "r_goal",
+                     "config": cfg, "curve": [{k: last[i].get(k) for k in ("iteration", "reward", "r_traj", "r_goal", "motion",
                                                                             "sim_success", "clip_frac", "approx_kl")}
                                               for i in sorted(last)],
                      "eval": {arm: {k: r[k] for k in ("first_seed", "outcomes", "control_steps")} for arm, r in evals.items()}})
@@ -856,13 +857,16 @@ def main(argv=None):
         p = train.config_parser("experiments.py q2", COMMANDS[cmd] + ". Takes every flag of train.py.")
         p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default 0 1 2)")
         p.add_argument("--results", default=None, help="per-trial outcomes (default results/q2_<task>.json)")
+        p.add_argument("--init-from", default=None, metavar="DIR", help="a run whose matching stages the first seed "
+                       "starts from (e.g. its SFT model)")
         a = p.parse_args(rest)
         try:
             cfg = train.config_from(a).resolved()
         except ValueError as err:
             p.error(str(err))
         out = a.out or os.path.join("runs", f"q2_{cfg.task}")
-        return q2(replace(cfg, out=out), a.seeds, out, a.results or os.path.join("results", f"q2_{cfg.task}.json"))
+        return q2(replace(cfg, out=out), a.seeds, out, a.results or os.path.join("results", f"q2_{cfg.task}.json"),
+                  a.init_from)
     if cmd == "gather":
         p = argparse.ArgumentParser(prog="experiments.py gather", description=COMMANDS[cmd])
         p.add_argument("--runs", nargs="+", required=True, help="finished run directories (the first is the base)")

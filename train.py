@@ -104,8 +104,9 @@ class Config:
     wm_steps: int = _f(5000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
-    # RL (Alg. 1), the paper's defaults
-    iterations: int = _f(16, "RL iterations (rollout + update)", AT_LEAST_1)
+    # RL (Alg. 1): the paper's values, except where a help says why not (measured with the simulator as W)
+    iterations: int = _f(32, "RL iterations (rollout + update; 16 at lr 3e-5 stops short, docs/results.md)",
+                         AT_LEAST_1)
     resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
                      "the expert's final frame as goal)", AT_LEAST_0)
     goal_image: str = _f("frame", "I_g*: the reset's final expert frame, or (learned world model) model: the world "
@@ -118,12 +119,14 @@ class Config:
     clip_eps: float = _f(0.2, "FPO clip epsilon", (lambda v: 0 < v < 1, "in (0, 1)"))
     epochs: int = _f(2, "E: passes over the stored chunks per iteration", AT_LEAST_1)
     minibatch: int = _f(64, "chunks per FPO minibatch", AT_LEAST_1)
-    rl_lr: float = _f(1e-5, "action-head learning rate (AdamW)", POSITIVE)
+    rl_lr: float = _f(3e-5, "action-head learning rate (AdamW; at 1e-5 the policy hardly moves, docs/results.md)",
+                      POSITIVE)
     max_grad_norm: float = _f(5.0, "gradient-norm clip", POSITIVE)
     max_log_ratio: float = _f(5.0, "straight-through clamp of the FPO log-ratio", POSITIVE)
     world_model: str = _f("learned", "the world model of RL: learned (the paper's), or sim: the simulator itself as "
                           "a perfect world model (an oracle)", one_of("learned", "sim"))
-    reward: str = _f("combined", "reward (the ablation)", one_of("traj", "goal", "combined"))
+    reward: str = _f("goal", "reward: goal (the goal term alone), traj or combined (the paper's, which even with the "
+                     "simulator as world model is won by not moving: docs/results.md)", one_of("traj", "goal", "combined"))
     lam_traj: float = _f(1.0, "lambda_traj of the combined reward", NON_NEGATIVE)
     lam_goal: float = _f(5.0, "lambda_goal of the combined reward (= N: the goal term, paid once, weighs as "
                          "much as the N trajectory terms)", NON_NEGATIVE)

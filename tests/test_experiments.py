@@ -139,6 +139,11 @@ def test_q2_writes_three_arms_per_trial(tmp_path):
     q2 = tmp_path / "q2"
     assert os.stat(q2 / "seed1" / "world_model.pt").st_ino == os.stat(q2 / "seed0" / "world_model.pt").st_ino
     assert os.stat(q2 / "seed1_sim" / "sft.pt").st_ino == os.stat(q2 / "seed1" / "sft.pt").st_ino
+    # a run made before a field existed is read at that field's default
+    older = json.load(open(q2 / "seed0_sim" / "config.json"))
+    del older["wm_patch"]
+    train.write_json(str(q2 / "seed0_sim" / "config.json"), older)
     table = experiments.gather([str(q2 / "seed0"), str(q2 / "seed0_sim")], str(tmp_path / "sweep.json"))
     assert table["runs"][1]["settings"] == {"world_model": "sim"}
+    assert table["runs"][1]["config"]["wm_patch"] == train.Config().wm_patch
     assert all(c["sim_success"] is not None for c in table["runs"][1]["curve"])

@@ -266,24 +266,18 @@ def test_measured_joint_speed_stays_near_the_limit():
     assert 0.95 * ur5.MAX_JOINT_SPEED < top <= 1.15 * ur5.MAX_JOINT_SPEED
 
 
-@pytest.mark.parametrize("bad", [np.full((2, 7), np.nan), [[0.0] * 7, [np.inf] * 7], np.zeros(7), np.zeros((2, 6)),
-                                 np.zeros((0, 7))])
-def test_bad_chunks_raise_and_nothing_moves(envs, bad):
+@pytest.mark.parametrize("bad,error", [(np.full((2, 7), np.nan), ValueError), ([[0.0] * 7, [np.inf] * 7], ValueError),
+                                       (np.zeros(7), ValueError), (np.zeros((2, 6)), ValueError),
+                                       (np.zeros((0, 7)), ValueError),
+                                       # anything but real numbers is refused, not coerced
+                                       (np.ones((2, 7), bool), TypeError), (np.ones((2, 7), complex), TypeError),
+                                       (np.full((2, 7), "0.1"), TypeError), ([[0.1] * 6 + ["open"]], TypeError),
+                                       (np.full((2, 7), None), TypeError)])
+def test_bad_chunks_raise_and_nothing_moves(envs, bad, error):
     env = envs["laptop"]
     env.reset(0)
     before = env.data.qpos.copy(), env.data.time
-    with pytest.raises(ValueError, match="chunk"):
-        env.step(bad)
-    assert np.array_equal(env.data.qpos, before[0]) and env.data.time == before[1]
-
-
-@pytest.mark.parametrize("bad", [np.ones((2, 7), bool), np.ones((2, 7), complex), np.full((2, 7), "0.1"),
-                                 [[0.1] * 6 + ["open"]], np.full((2, 7), None)])
-def test_chunks_of_anything_but_real_numbers_are_refused(envs, bad):
-    env = envs["laptop"]
-    env.reset(0)
-    before = env.data.qpos.copy(), env.data.time
-    with pytest.raises(TypeError, match="chunk"):
+    with pytest.raises(error, match="chunk"):
         env.step(bad)
     assert np.array_equal(env.data.qpos, before[0]) and env.data.time == before[1]
 
