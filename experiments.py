@@ -420,34 +420,42 @@ def pooled(per_seed: dict) -> dict:
             "median_control_steps": float(np.median(steps)) if steps else None}
 
 
-def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | None = None) -> dict:
+Q2_ARMS = ("sft", "rl_learned", "rl_sim", "action_only")
+
+
+def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | None = None, arms=Q2_ARMS) -> dict:
     """Q2, Tables I and II, three arms on the same held-out seeds: SFT, RL with the learned world
     model, RL with the simulator as world model (the same RL settings), and the action-only flow
     policy trained on the same demonstrations; one run directory per arm and training seed (runs
     after the first share its demonstrations, play data and world model, as a pretrained world
-    model is shared; the first may start from ``init_from``'s matching stages). Per-trial outcomes
-    go to ``results`` (``results/q2_<task>.json``)."""
-    arms, first = {"sft": {}, "rl_learned": {}, "rl_sim": {}, "action_only": {}}, os.path.join(out, f"seed{seeds[0]}")
+    model is shared; the first may start from ``init_from``'s matching stages). ``arms`` picks a
+    subset (e.g. SFT and RL for another world model). Per-trial outcomes go to ``results``
+    (``results/q2_<task>.json``)."""
+    per_arm, first = {arm: {} for arm in arms}, os.path.join(out, f"seed{seeds[0]}")
     keep = ("outcomes", "control_steps")
     for s in seeds:
         learned = os.path.join(out, f"seed{s}")
         res = train.run(replace(cfg, seed=s, out=learned, world_model="learned"), resume=True,
                         init_from=first if s != seeds[0] else init_from)["eval"]
-        sim = train.run(replace(cfg, seed=s, out=learned + "_sim", world_model="sim"), resume=True, init_from=learned)
-        base = train.Config(**json.load(open(os.path.join(learned, "config.json"))))
-        if not os.path.exists(os.path.join(learned, "action_only.pt")):
-            train.train_wam(base, *train.split(ur5.load_episodes(os.path.join(learned, "demos.npz"))),
-                            train.Log(learned), video=False)
-        only = train.evaluate(train.load_model(os.path.join(learned, "action_only.pt"), WorldActionModel, base.device),
-                              cfg.task, base.eval_episodes, base.eval_first_seed, seed=s, unipc_steps=base.unipc_steps,
-                              shift=base.shift)
-        for arm, r in (("sft", res["sft"]), ("rl_learned", res["rl"]), ("rl_sim", sim["eval"]["rl"]), ("action_only", only)):
-            arms[arm][str(s)] = {k: r[k] for k in keep}
+        got = {"sft": res["sft"], "rl_learned": res["rl"]}
+        if "rl_sim" in arms:
+            got["rl_sim"] = train.run(replace(cfg, seed=s, out=learned + "_sim", world_model="sim"), resume=True,
+                                      init_from=learned)["eval"]["rl"]
+        if "action_only" in arms:
+            base = train.Config(**json.load(open(os.path.join(learned, "config.json"))))
+            if not os.path.exists(os.path.join(learned, "action_only.pt")):
+                train.train_wam(base, *train.split(ur5.load_episodes(os.path.join(learned, "demos.npz"))),
+                                train.Log(learned), video=False)
+            got["action_only"] = train.evaluate(train.load_model(os.path.join(learned, "action_only.pt"), WorldActionModel,
+                                                                 base.device), cfg.task, base.eval_episodes,
+                                                base.eval_first_seed, seed=s, unipc_steps=base.unipc_steps, shift=base.shift)
+        for arm in arms:
+            per_arm[arm][str(s)] = {k: got[arm][k] for k in keep}
     config = {k: v for k, v in asdict(cfg).items() if k not in ("out", "seed", "world_model")}
     summary = {"task": cfg.task, "first_seed": cfg.eval_first_seed, "episodes": cfg.eval_episodes, "seeds": seeds,
-               "arms": {arm: {s: r["outcomes"] for s, r in per.items()} for arm, per in arms.items()},
-               "control_steps": {arm: {s: r["control_steps"] for s, r in per.items()} for arm, per in arms.items()},
-               "pooled": {arm: pooled(per) for arm, per in arms.items()}, "config": config}
+               "arms": {arm: {s: r["outcomes"] for s, r in per.items()} for arm, per in per_arm.items()},
+               "control_steps": {arm: {s: r["control_steps"] for s, r in per.items()} for arm, per in per_arm.items()},
+               "pooled": {arm: pooled(per) for arm, per in per_arm.items()}, "config": config}
     os.makedirs(os.path.dirname(results) or ".", exist_ok=True)
     train.write_json(results, summary)
     print(q2_table(summary))
@@ -859,6 +867,8 @@ def main(argv=None):
         p.add_argument("--results", default=None, help="per-trial outcomes (default results/q2_<task>.json)")
         p.add_argument("--init-from", default=None, metavar="DIR", help="a run whose matching stages the first seed "
                        "starts from (e.g. its SFT model)")
+        p.add_argument("--arms", nargs="+", choices=Q2_ARMS, default=list(Q2_ARMS),
+                       help="the arms to run (default all; sft and rl_learned come from one run)")
         a = p.parse_args(rest)
         try:
             cfg = train.config_from(a).resolved()
@@ -866,7 +876,7 @@ def main(argv=None):
             p.error(str(err))
         out = a.out or os.path.join("runs", f"q2_{cfg.task}")
         return q2(replace(cfg, out=out), a.seeds, out, a.results or os.path.join("results", f"q2_{cfg.task}.json"),
-                  a.init_from)
+                  a.init_from, tuple(a.arms))
     if cmd == "gather":
         p = argparse.ArgumentParser(prog="experiments.py gather", description=COMMANDS[cmd])
         p.add_argument("--runs", nargs="+", required=True, help="finished run directories (the first is the base)")

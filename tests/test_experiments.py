@@ -139,6 +139,9 @@ def test_q2_writes_three_arms_per_trial(tmp_path):
     q2 = tmp_path / "q2"
     assert os.stat(q2 / "seed1" / "world_model.pt").st_ino == os.stat(q2 / "seed0" / "world_model.pt").st_ino
     assert os.stat(q2 / "seed1_sim" / "sft.pt").st_ino == os.stat(q2 / "seed1" / "sft.pt").st_ino
+    # a subset of the arms reuses the finished runs and reports the same trials
+    subset = experiments.q2(cfg, [0, 1], cfg.out, str(tmp_path / "q2_subset.json"), arms=("sft", "rl_learned"))
+    assert set(subset["arms"]) == {"sft", "rl_learned"} and subset["arms"]["sft"] == saved["arms"]["sft"]
     # a run made before a field existed is read at that field's default
     older = json.load(open(q2 / "seed0_sim" / "config.json"))
     del older["wm_patch"]
