@@ -228,9 +228,11 @@ class WorldModelHistory:
     frames (the prediction in a rollout, what a camera saw on a real robot) and the commanded poses.
     """
 
-    def __init__(self, world_model, images: np.ndarray, poses, control_hz: float, generator=None):
+    def __init__(self, world_model, images: np.ndarray, poses, control_hz: float, generator=None,
+                 members: tuple | None = None):
         cfg = world_model.config
         self.world_model, self.control_hz, self.generator = world_model, control_hz, generator
+        self.members = members or (slice(None), len(images))  # (these rows, of how many): see `draw`
         self.frames = world_model.resize(as_video(images)).expand(-1, 1 + cfg.history_frames, -1, -1, -1, -1)
         self.poses = torch.as_tensor(poses, dtype=torch.float32, device=world_model.device)[:, None].expand(
             -1, cfg.history_poses, -1)
@@ -238,7 +240,9 @@ class WorldModelHistory:
     def predict(self, actions):
         """(V^W ``[M, T_w, V, 3, S, S]``, the commanded future poses ``[M, T_w * pose_hz / frame_hz, 7]``)."""
         future = T_a(actions, self.poses[:, -1], self.control_hz, self.world_model.config.pose_hz)
-        return self.world_model.predict(self.frames, self.poses, future, self.generator), future
+        noise = draw(self.generator, *self.members, self.world_model.noise_dim) if self.world_model.config.generative \
+            else None
+        return self.world_model.predict(self.frames, self.poses, future, noise=noise), future
 
     def advance(self, video: torch.Tensor, future_poses: torch.Tensor) -> None:
         cfg = self.world_model.config
@@ -300,13 +304,20 @@ class SimulatorHistory:
         self.frames = video[:, -1:]
 
 
-def start_history(world_model, resets, group_size: int, control_hz: float, generator=None):
+def draw(generator, rows: slice, total: int, dim: int) -> torch.Tensor:
+    """Standard normal noise ``[rows, dim]`` cut from one draw for ``total`` members: a member's
+    noise is the same whichever process holds it (parallel.py)."""
+    return torch.randn(total, dim, generator=generator)[rows]
+
+
+def start_history(world_model, resets, group_size: int, control_hz: float, generator=None, members=None):
     """The world model's side of B * G members sharing each reset (`eq:shared-reset`); a generative
-    world model samples with ``generator``."""
+    world model samples with ``generator`` (``members``: see ``WorldModelHistory``)."""
     if isinstance(world_model, SimulatorWorldModel):
         return SimulatorHistory(world_model, resets, group_size)
     return WorldModelHistory(world_model, np.repeat(np.stack([r.images for r in resets]), group_size, 0),
-                             np.repeat(np.stack([r.pose for r in resets]), group_size, 0), control_hz, generator)
+                             np.repeat(np.stack([r.pose for r in resets]), group_size, 0), control_hz, generator,
+                             members)
 
 
 def consequence_start(wam, world_model) -> int:
@@ -321,23 +332,30 @@ def consequence_start(wam, world_model) -> int:
 @torch.no_grad()
 def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: int, *, generator=None,
                         num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT, num_probes: int = 4,
-                        lam_traj: float = 1.0, lam_goal: float = 1.0) -> Rollout:
+                        lam_traj: float = 1.0, lam_goal: float = 1.0, part: range | None = None) -> Rollout:
     """Alg. 1 lines 2-10 for B = len(resets) groups of G = ``group_size`` members sharing each reset
     (`eq:shared-reset`), N = ``num_chunks`` chunks: sample (V^C, a, z) with UniPC, predict
-    V^W = W(o, T_a(a)), reward, and continue from o' = Ext_obs(V^W) (`eq:model-transition`)."""
+    V^W = W(o, T_a(a)), reward, and continue from o' = Ext_obs(V^W) (`eq:model-transition`).
+
+    ``part``: the groups to roll out (default all; a process of parallel.py rolls out its block).
+    The noise of all B * G members is drawn in the same order either way and each part keeps its
+    rows, so a group's rollout does not depend on how the groups are split."""
     if not resets or group_size < 1 or num_chunks < 1:
         raise ValueError("need at least one reset, group_size >= 1 and num_chunks >= 1")
-    B, G, N = len(resets), group_size, num_chunks
+    part = range(len(resets)) if part is None else part
+    G, N, M_all = group_size, num_chunks, len(resets) * group_size
+    resets, rows = [resets[b] for b in part], slice(part.start * G, part.stop * G)
+    B = len(resets)
     M = B * G
     start = consequence_start(wam, world_model)
     instructions = [r.instruction for r in resets for _ in range(G)]
     goal = world_model.resize(as_video(np.stack([r.goal for r in resets]))[:, 0]).repeat_interleave(G, 0)
-    history = start_history(world_model, resets, G, wam.config.control_hz, generator)
+    history = start_history(world_model, resets, G, wam.config.control_hz, generator, (rows, M_all))
     obs = ext_obs(history.frames)  # the model world runs at the world model's resolution from the start
     out = {k: [] for k in ("z", "latent", "words", "actions", "obs", "video_c", "video_w", "r_traj")}
     for _ in range(N):
         cond = wam.condition(obs, instructions)
-        z = wam.sample_latent(cond, generator, num_steps, shift)
+        z = wam.sample_latent(cond, num_steps=num_steps, shift=shift, noise=draw(generator, rows, M_all, wam.dim))
         video_c, actions = wam.decode(z)
         video_w, future_poses = history.predict(actions)
         out["r_traj"].append(reward.trajectory_reward(video_c[:, 1:], video_w[:, start:], wam.config.future_frames))
@@ -354,7 +372,8 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
         return torch.stack(out[key], 1).reshape(B, G, N, *out[key][0].shape[1:])
 
     z = grid("z")
-    probe_tau, probe_eps = fpo.sample_probes(M * N, num_probes, wam.dim, generator=generator)
+    probe_tau, probe_eps = fpo.sample_probes(M_all * N, num_probes, wam.dim, generator=generator)
+    probe_tau, probe_eps = probe_tau[rows.start * N: rows.stop * N], probe_eps[rows.start * N: rows.stop * N]
     cond = Condition(grid("latent").reshape(M * N, -1), grid("words").reshape(M * N, -1))
     observations = np.stack(out["obs"], 1).reshape(B, G, N, *obs.shape[1:])
     return Rollout(z=z, cond=cond, probe_tau=probe_tau.to(z.device), probe_eps=probe_eps.to(z.device),

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 import fpo
+import parallel
 import reward
 import rollout
 import ur5
@@ -151,7 +152,10 @@ class Config:
                 _bad(f.name, value, what)
         if not any(cfg.lambdas):
             _bad(f"lam_{'goal' if cfg.reward == 'goal' else 'traj'}", 0.0, f"> 0 for --reward {cfg.reward}")
-        cfg.device = str(resolve_device(cfg.device))
+        if cfg.goal_image == "model" and cfg.world_model == "sim":
+            _bad("goal_image", "model", "frame with --world-model sim (no learned model to imagine the goal)")
+        cfg.device = str(parallel.device(cfg.device) or _bad(
+            "device", cfg.device, "auto, cpu, or cuda / cuda:N where torch sees that CUDA device"))
         try:  # the models' own checks (patch, heads), before any work
             cfg.wam_config(), cfg.wm_config()
         except ValueError as err:
@@ -187,21 +191,11 @@ def _bad(name: str, value, what: str):
     raise RunError(f"--{name.replace('_', '-')} must be {what}, got {value!r}")
 
 
-def resolve_device(name: str) -> torch.device:
-    """``auto`` is CUDA when available, else the CPU; a device this machine lacks is an error."""
-    try:
-        dev = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name)
-    except RuntimeError:
-        dev = None
-    if dev is None or dev.type not in ("cpu", "cuda") or (dev.type == "cuda" and (dev.index or 0) >= torch.cuda.device_count()):
-        _bad("device", name, "auto, cpu, or cuda / cuda:N where torch sees that CUDA device")
-    return dev
-
-
 # ------------------------------------------------------------------------------------ files that survive a kill
 
 def write_json(path: str, obj) -> None:
-    ur5.atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+    if parallel.is_main():  # here and below: with several processes, rank 0 alone writes
+        ur5.atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
 
 
 # What each kind of checkpoint holds: (its config class, what to call it in an error).
@@ -211,8 +205,9 @@ KINDS = {WorldActionModel: (WAMConfig, "a policy (sft.pt, rl.pt)"),
 
 def save_model(path: str, model, **extra) -> None:
     """Kind, config and weights (normalisation statistics included) plus ``extra``, atomically."""
-    ur5.atomic_write(path, lambda f: torch.save({"kind": type(model).__name__, "config": asdict(model.config),
-                                                 "state_dict": model.state_dict(), **extra}, f))
+    if parallel.is_main():
+        ur5.atomic_write(path, lambda f: torch.save({"kind": type(model).__name__, "config": asdict(model.config),
+                                                     "state_dict": model.state_dict(), **extra}, f))
 
 
 def read_checkpoint(path: str, kind: type) -> dict:
@@ -245,7 +240,7 @@ class Log:
 
     def __init__(self, out: str):
         os.makedirs(out, exist_ok=True)
-        self.path = os.path.join(out, "metrics.jsonl")
+        self.path = os.path.join(out, "metrics.jsonl") if parallel.is_main() else os.devnull  # rank 0 alone writes
 
     def __call__(self, stage: str, **row):
         with open(self.path, "a+b") as f:
@@ -275,8 +270,11 @@ def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps:
     ``val_every`` steps the mean ``val_loss`` over 8 fixed batches (fixed noise too) decides the
     checkpoint: the lowest validation loss is kept (the paper's selection). The best so far lives
     in ``ckpt + ".partial"`` and becomes ``ckpt`` when training ends, so ``ckpt`` exists only for a
-    finished stage. Every ``snapshot_every`` steps the weights are kept as ``<ckpt stem>_step<k>.pt``."""
+    finished stage. Every ``snapshot_every`` steps the weights are kept as ``<ckpt stem>_step<k>.pt``.
+    Several processes (parallel.py) train on slices of the same minibatches, each with its own noise."""
     rng, g = np.random.default_rng(0), torch.Generator().manual_seed(seed)
+    g_noise = g if parallel.world() == 1 else torch.Generator().manual_seed(seed * 1_000_003 + parallel.rank())
+    step_loss, mine = parallel.data_parallel(model, train_loss), parallel.share(batch)
     val_idx = [rng.integers(0, n_val, batch) for _ in range(8)]
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -284,7 +282,7 @@ def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps:
     best, start = math.inf, time.time()
     for step in range(1, steps + 1):
         model.train()
-        loss = train_loss(torch.randint(n_train, (batch,), generator=g).numpy(), g)
+        loss = step_loss(torch.randint(n_train, (batch,), generator=g)[mine.start: mine.stop].numpy(), g_noise)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"[{name}] the training loss is {loss.item()} at step {step}; nothing more is saved")
         opt.zero_grad(set_to_none=True)
@@ -296,18 +294,22 @@ def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps:
             save_model(f"{os.path.splitext(ckpt)[0]}_step{step}.pt", model, step=step, **(extra or {}))
         if step % val_every == 0 or step == steps:
             model.eval()
-            with torch.no_grad():
-                val = float(np.mean([val_loss(v, torch.Generator().manual_seed(1000 + i)).item()
-                                     for i, v in enumerate(val_idx)]))
+            with torch.no_grad():  # the fixed batches split over the processes, their sum agreed by all
+                val = np.sum([val_loss(val_idx[i], torch.Generator().manual_seed(1000 + i)).item()
+                              for i in parallel.share(len(val_idx))])
+                val = parallel.total(torch.tensor(val, dtype=torch.float64)).item() / len(val_idx)
+                loss = parallel.total(loss) / parallel.world()
             if val < best:
                 best = val
                 save_model(f"{ckpt}.partial", model, step=step, val_loss=val, **(extra or {}))
             print(f"[{name}] step {step:5d}/{steps}  loss {loss.item():.4f}  val {val:.4f}  best {best:.4f}  "
                   f"{_eta(start, step, steps)}", flush=True)
             log(name, step=step, loss=loss.item(), val_loss=val, best_val_loss=best, elapsed_s=time.time() - start)
-    if not os.path.exists(f"{ckpt}.partial"):
+    if not math.isfinite(best):
         raise FloatingPointError(f"[{name}] no finite validation loss in {steps} steps; nothing was saved")
-    os.replace(f"{ckpt}.partial", ckpt)
+    if parallel.is_main():
+        os.replace(f"{ckpt}.partial", ckpt)
+    parallel.barrier()
     return best
 
 
@@ -365,8 +367,11 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
                reuse_trunk: bool = True) -> dict:
     """Alg. 1 lines 12-18: E epochs of minibatch updates of theta_a with `eq:clipped_fpo`, the
     ratio `eq:action_fpo_ratio` from the stored probes, L_old fixed from before the update. A
-    non-finite loss or gradient stops the update before the step that would use it."""
+    non-finite loss or gradient stops the update before the step that would use it. Several
+    processes (parallel.py) draw minibatches over all their chunks, each computes the objective's
+    share of its own rows, and the gradients are summed: all take one process's step."""
     z = roll.z.reshape(-1, wam.dim)
+    lo, n_all = parallel.rank() * len(z), parallel.world() * len(z)  # every process holds as many chunks
     tau, eps, Q = roll.probe_tau, roll.probe_eps, roll.probe_tau.shape[1]
     cache = trunk_cache(wam, z, tau, eps, roll.cond) if reuse_trunk else None
 
@@ -381,21 +386,26 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
         loss_old = torch.cat([loss(rows) for rows in torch.arange(len(z)).split(minibatch)])
     diags, params = [], wam.action_parameters()
     for epoch in range(epochs):
-        for rows in torch.randperm(len(z), generator=generator).split(minibatch):
-            rho = fpo.fpo_ratio(loss_old[rows], loss(rows), max_log_ratio)
-            J = fpo.clipped_objective(rho, adv[rows], clip_eps)
+        for batch in torch.randperm(n_all, generator=generator).split(minibatch):
+            rows = batch[(batch >= lo) & (batch < lo + len(z))] - lo
             opt.zero_grad(set_to_none=True)
-            (-J).backward()
+            rho, J = torch.ones(0), torch.zeros(())
+            if len(rows):
+                rho = fpo.fpo_ratio(loss_old[rows], loss(rows), max_log_ratio)
+                J = fpo.clipped_objective(rho, adv[rows], clip_eps) * (len(rows) / len(batch))
+                (-J).backward()
+            parallel.sum_gradients(params)
+            J, rho, adv_b = parallel.total(J), parallel.cat(rho.detach()), parallel.cat(adv[rows])
             grad_norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
             if not (torch.isfinite(J) and torch.isfinite(grad_norm)):
                 raise FloatingPointError(f"FPO epoch {epoch + 1}: objective {J.item()}, gradient norm "
                                          f"{grad_norm.item()}; the update stops before using them")
             opt.step()
-            diags.append({**fpo.fpo_diagnostics(rho.detach(), adv[rows], clip_eps), "objective": J.item(),
+            diags.append({**fpo.fpo_diagnostics(rho, adv_b, clip_eps), "objective": J.item(),
                           "grad_norm": grad_norm.item()})
     out = {k: float(np.mean([d[k] for d in diags])) for k in diags[0]}
     out.update(ratio_min=min(d["ratio_min"] for d in diags), ratio_max=max(d["ratio_max"] for d in diags),
-               loss_old=loss_old.mean().item())
+               loss_old=parallel.cat(loss_old).mean().item())
     return out
 
 
@@ -403,26 +413,30 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
                  on_rollout=None):
     """One pass of Alg. 1; everything random is seeded by (seed, iteration), so a resumed run
     repeats the uninterrupted one. ``on_rollout(roll, resets)`` may add metrics (the experiments'
-    model-space success). Returns (metrics, rollout)."""
+    model-space success). Returns (metrics, rollout). With several processes (parallel.py) each
+    rolls out its block of the groups; the metrics are over all."""
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
     pick = np.random.default_rng([cfg.seed, it]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
     chosen = [resets[i] for i in pick]
     t0 = time.time()
     roll = rollout.cross_model_rollout(wam, world_model, chosen, cfg.group_size, cfg.chunks, generator=g,
                                        num_steps=cfg.unipc_steps, shift=cfg.shift, num_probes=cfg.probes,
-                                       lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1])
+                                       lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1],
+                                       part=(part := parallel.share(cfg.groups)))
     t1 = time.time()
     adv = reward.group_advantages(reward.suffix_returns(roll.rewards, cfg.gamma))
     stats = fpo_update(wam, roll, adv.reshape(-1), opt, epochs=cfg.epochs, minibatch=cfg.minibatch,
                        clip_eps=cfg.clip_eps, max_grad_norm=cfg.max_grad_norm, max_log_ratio=cfg.max_log_ratio,
                        generator=g, reuse_trunk=reuse_trunk)
     t2 = time.time()
-    extra = {"motion": (roll.actions[..., 1:, :6] - roll.actions[..., :-1, :6]).abs().sum(-1).mean().item()}
-    extra.update({} if roll.sim_success is None else {"sim_success": roll.sim_success.float().mean().item()})
-    extra.update({} if on_rollout is None else on_rollout(roll, chosen))
-    return {"iteration": it + 1, "r_traj": roll.r_traj.mean().item(), "r_goal": roll.r_goal.mean().item(),
-            "reward": roll.rewards.mean().item(), "adv_mean": adv.mean().item(), "adv_std": adv.std().item(),
-            "adv_abs_max": adv.abs().max().item(), **stats, **extra, "rollout_s": t1 - t0, "update_s": t2 - t1}, roll
+    acts, adv = parallel.cat(roll.actions), parallel.cat(adv)
+    extra = {"motion": (acts[..., 1:, :6] - acts[..., :-1, :6]).abs().sum(-1).mean().item()}
+    extra.update({} if roll.sim_success is None else {"sim_success": parallel.cat(roll.sim_success).float().mean().item()})
+    extra.update({} if on_rollout is None else on_rollout(roll, chosen[part.start: part.stop]))
+    return {"iteration": it + 1, **{k: parallel.cat(getattr(roll, n)).mean().item() for k, n in (
+                ("r_traj", "r_traj"), ("r_goal", "r_goal"), ("reward", "rewards"))},
+            "adv_mean": adv.mean().item(), "adv_std": adv.std().item(), "adv_abs_max": adv.abs().max().item(),
+            **stats, **extra, "rollout_s": t1 - t0, "update_s": t2 - t1}, roll
 
 
 def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log: Log, resume: bool, on_rollout=None):
@@ -470,14 +484,15 @@ def evaluate(wam: WorldActionModel, task: str, episodes: int, first_seed: int, *
 
     Each chunk is sampled for all running episodes at once and executed row by row; an episode
     ends at the first control step where ``success()`` holds, or at the task's time limit. Time is
-    simulated seconds (control steps / control_hz)."""
+    simulated seconds (control steps / control_hz). Several processes (parallel.py) each run a
+    block of the seeds with their own sampling noise (rank 0's is one process's)."""
     wam.eval()
-    g, cfg = torch.Generator().manual_seed(seed), wam.config
+    g, cfg, mine = torch.Generator().manual_seed(seed + 1_000_003 * parallel.rank()), wam.config, parallel.share(episodes)
     envs = [ur5.UR5Sim(task, image_size=cfg.image_size, cameras=cfg.cameras, control_hz=cfg.control_hz)
-            for _ in range(min(pool, episodes))]
+            for _ in range(max(1, min(pool, len(mine))))]
     results, start = [], time.time()
-    for w0 in range(0, episodes, len(envs)):
-        seeds = list(range(first_seed + w0, first_seed + min(w0 + len(envs), episodes)))
+    for w0 in range(0, len(mine), len(envs)):
+        seeds = list(range(first_seed + mine.start + w0, first_seed + mine.start + min(w0 + len(envs), len(mine))))
         obs = [envs[i].reset(s) for i, s in enumerate(seeds)]
         steps, done = [0] * len(seeds), [False] * len(seeds)
         for _ in range(envs[0].max_chunks):
@@ -494,7 +509,8 @@ def evaluate(wam: WorldActionModel, task: str, episodes: int, first_seed: int, *
                         done[i] = True
                         break
         results += [(done[i], steps[i], steps[i] / envs[i].control_hz, seeds[i]) for i in range(len(seeds))]
-        print(f"  eval episodes {len(results)}/{episodes}  {_eta(start, len(results), episodes)}", flush=True)
+        print(f"  eval episodes {len(results)}/{len(mine)}  {_eta(start, len(results), len(mine))}", flush=True)
+    results = parallel.gather(results)
     ok = [r for r in results if r[0]]
     s = len(ok)
     out = {"success_rate": s / episodes, "successes": s, "episodes": episodes, "ci95": wilson(s, episodes),
@@ -588,14 +604,15 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
     """The run directory: a fresh run refuses one that holds a run unless ``overwrite``;
     ``init_from`` links in the stage files of another run that match this run's settings."""
     existing = _run_files(cfg.out)
+    parallel.barrier()  # every process has looked before rank 0 changes anything
     if existing and not resume:
         if not overwrite:
             raise RunError(f"{cfg.out} already holds a run ({', '.join(existing[:4])}...): --resume continues it, "
                            "--overwrite replaces it, or choose another --out")
-        for f in existing:
+        for f in existing if parallel.is_main() else ():
             os.remove(os.path.join(cfg.out, f))
     os.makedirs(cfg.out, exist_ok=True)
-    made = _manifest(init_from) if init_from else {}
+    made = _manifest(init_from) if init_from and parallel.is_main() else {}
     for stage, (name, _, _) in STAGES.items():
         if made.get(stage) == stage_key(cfg, stage) and os.path.exists(os.path.join(init_from, name)) \
                 and not os.path.exists(os.path.join(cfg.out, name)):
@@ -603,6 +620,7 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
                 _link(os.path.join(init_from, f), os.path.join(cfg.out, f))
             record_stage(cfg, stage)
             print(f"   {name} from {init_from}", flush=True)
+    parallel.barrier()
 
 
 def _link(src: str, dst: str) -> None:
@@ -615,6 +633,10 @@ def _link(src: str, dst: str) -> None:
 def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: str | None = None) -> dict:
     """Demonstrations, play data, SFT, world model, RL, and the SFT-vs-RL evaluation."""
     cfg = cfg.resolved()
+    parallel.init(torch.device(cfg.device))
+    for name in ("groups", "sft_batch", "wm_batch"):  # a group never spans processes; batches split evenly
+        if getattr(cfg, name) % parallel.world():
+            _bad(name, getattr(cfg, name), f"a multiple of the number of processes ({parallel.world()})")
     prepare(cfg, resume, overwrite, init_from)
     resume = resume or bool(init_from)
     if resume:
@@ -632,6 +654,7 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
         if key and not done:
             record_stage(cfg, key)
         result = load() if done else make()
+        parallel.barrier()  # what rank 0 wrote is there for all
         wall[name] = time.time() - t
         log("wall", name=name, seconds=wall[name])
         return result
@@ -639,8 +662,13 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
     def episodes(name, key, kind, count, first_seed):
         path = os.path.join(cfg.out, STAGES[key][0])
 
-        def make():
-            ur5.save_episodes(path, eps := ur5.collect(cfg.task, count, first_seed, kind, cfg.image_size, cfg.views))
+        def make():  # each process its block of the seeds (a policy numbers its episodes from the first seed)
+            mine = parallel.share(count)
+            policy = kind if isinstance(kind, str) else lambda env, rng, i: kind(env, rng, mine.start + i)
+            eps = parallel.gather(ur5.collect(cfg.task, len(mine), first_seed + mine.start, policy, cfg.image_size,
+                                              cfg.views))
+            if parallel.is_main():
+                ur5.save_episodes(path, eps)
             return eps
 
         return stage(name, key, make, lambda: _loaded(path))
@@ -667,7 +695,7 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
     reset_eps = train_eps if not cfg.resets else rollout.expert_episodes(cfg.task, cfg.resets, RESET_SEED, cfg.image_size,
                                                                          cfg.views)
     resets = rollout.resets_from(reset_eps)
-    if cfg.goal_image == "model" and cfg.world_model == "learned":
+    if cfg.goal_image == "model":
         goals = rollout.model_goals(wm, reset_eps, wam.config.control_hz, torch.Generator().manual_seed(cfg.wm_seed))
         resets = [replace(r, goal=g) for r, g in zip(resets, goals)]
     rl_wam = stage("rl", "rl", lambda: rl_stage(cfg, load_model(sft_path, WorldActionModel, cfg.device), wm, resets,
@@ -758,6 +786,8 @@ def main(argv=None):
         return run(config_from(a, a.tiny), resume=a.resume, overwrite=a.overwrite, init_from=a.init_from)
     except RunError as err:
         p.error(str(err))
+    finally:
+        parallel.close()
 
 
 if __name__ == "__main__":

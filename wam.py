@@ -397,10 +397,11 @@ class WorldActionModel(nn.Module):
     # ---------------------------------------------------------------- sampling and training
     @torch.no_grad()
     def sample_latent(self, cond: Condition, generator=None, num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT,
-                      order: int = 2):
-        """z ~ Pi^z(. | c) with the native UniPC sampler; conditioning frames and padding frozen."""
+                      order: int = 2, noise: torch.Tensor | None = None):
+        """z ~ Pi^z(. | c) with the native UniPC sampler; conditioning frames and padding frozen.
+        The starting ``noise [B, D_z]`` is drawn with ``generator`` unless given."""
         B = len(cond)
-        noise = torch.randn(B, self.dim, generator=generator).to(self.device)
+        noise = (torch.randn(B, self.dim, generator=generator) if noise is None else noise).to(self.device)
         frozen = ~self.mask
         value = torch.zeros(B, self.dim, device=self.device)
         value[:, : self.n_cond] = cond.latent

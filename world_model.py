@@ -117,6 +117,12 @@ class ActionConditionedWorldModel(nn.Module):
         """Seconds after the current observation of the T_w predicted frames."""
         return [(j + 1) / self.config.frame_hz for j in range(self.config.frames)]
 
+    @property
+    def noise_dim(self) -> int:
+        """Numbers of noise per prediction of a generative model (its T_w frames)."""
+        cfg = self.config
+        return cfg.frames * len(cfg.cameras) * 3 * cfg.image_size * cfg.image_size
+
     def freeze(self) -> "ActionConditionedWorldModel":
         """phi^0 stays fixed: no gradients, eval mode."""
         self.requires_grad_(False)
@@ -181,19 +187,20 @@ class ActionConditionedWorldModel(nn.Module):
         delta = self.out(h).reshape(B, V, n, n, cfg.frames, C, p, p).permute(0, 4, 1, 5, 2, 6, 3, 7)
         return (x[:, -1:] + delta.reshape(B, cfg.frames, V, C, S, S)).clamp(-1.0, 1.0)
 
-    def predict(self, images, poses_history, poses_future, generator=None) -> torch.Tensor:
+    def predict(self, images, poses_history, poses_future, generator=None, noise=None) -> torch.Tensor:
         """V^W of `eq:world-consequence`: frames ``[B, T_w, V, 3, S, S]`` on [0, 255] at
         ``frame_times()``, from ``images`` = frames ``[B, 1 + history_frames, V, 3, H, W]`` on
         [0, 255] (oldest first, the current observation last), ``poses_history [B, history_poses,
         7]`` (oldest first, the current pose last) and the commanded ``poses_future [B, frames *
         pose_hz / frame_hz, 7]`` at 1/pose_hz, 2/pose_hz, ... s. A generative model draws its noise
-        with ``generator`` (on the CPU), a regression model ignores it."""
+        ``[B, noise_dim]`` with ``generator`` (on the CPU) unless ``noise`` is given; a regression
+        model ignores both."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.training):
             if not self.config.generative:
                 return (self._forward(images, poses_history, poses_future) + 1.0) * 127.5
             B, cfg = len(images), self.config
             shape = (B, cfg.frames, len(cfg.cameras), 3, cfg.image_size, cfg.image_size)
-            noise = torch.randn(B, int(np.prod(shape[1:])), generator=generator).to(self.device)
+            noise = (torch.randn(B, self.noise_dim, generator=generator) if noise is None else noise).to(self.device)
 
             def velocity(z, tau):  # x-prediction, as the WAM's video stream (1 - tau clipped at 0.05)
                 x0 = self._forward(images, poses_history, poses_future, z.reshape(shape), tau).reshape(B, -1)

@@ -109,6 +109,22 @@ def test_rollout_shapes_determinism_and_batching():
     assert torch.equal(r.z, r2.z) and torch.equal(r.rewards, r2.rewards) and torch.equal(r.probe_eps, r2.probe_eps)
 
 
+@pytest.mark.parametrize("generative", [False, True])
+def test_a_split_of_the_groups_rolls_out_what_the_whole_batch_does(generative):
+    wam, _ = models()
+    torch.manual_seed(1)
+    wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=generative,
+                                              sample_steps=2)).freeze()
+    def roll(part):
+        return rollout.cross_model_rollout(wam, wm, resets(3), 2, 2, generator=torch.Generator().manual_seed(0),
+                                           num_steps=2, part=part)
+    whole, parts = roll(None), [roll(range(0, 1)), roll(range(1, 3))]
+    for key in ("z", "probe_tau", "probe_eps", "actions", "video_w", "rewards", "r_goal"):
+        assert torch.allclose(getattr(whole, key).float(), torch.cat([getattr(p, key) for p in parts]).float(),
+                              atol=1e-3), key
+    assert not torch.equal(parts[0].z, parts[1].z[:1])  # the parts' noise is their own rows, not a fresh draw
+
+
 def test_next_observation_comes_from_the_world_model_never_the_imagination():
     wam, wm = models()
     decode = wam.decode

@@ -293,12 +293,17 @@ def test_eval_flags_are_checked(finished, capsys):
         assert f"{flag} must be" in capsys.readouterr().err
 
 
+def test_a_model_goal_needs_a_learned_world_model():
+    with pytest.raises(ValueError, match="--goal-image must be frame with --world-model sim"):
+        train.Config(goal_image="model", world_model="sim").resolved()
+
+
 def test_device_auto_and_missing_cuda():
-    assert train.resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
-    assert train.resolve_device("cpu") == torch.device("cpu")
-    if not torch.cuda.is_available():
+    assert train.Config(device="auto").resolved().device == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert train.Config(device="cpu").resolved().device == "cpu"
+    for name in ("tpu", "gpu") + (() if torch.cuda.is_available() else ("cuda",)):
         with pytest.raises(ValueError, match="--device must be auto, cpu, or cuda / cuda:N where torch sees"):
-            train.resolve_device("cuda")
+            train.Config(device=name).resolved()
 
 
 def test_nan_stops_rl_before_anything_is_saved(tmp_path):
