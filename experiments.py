@@ -12,6 +12,7 @@ next to them; nothing in the method imports this file.
     python experiments.py fidelity --run runs/laptop
     python experiments.py gap --run runs/laptop
     python experiments.py bench --run runs/laptop
+    python experiments.py processes
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 from dataclasses import asdict, replace
@@ -810,6 +812,45 @@ def bench(run: str | None = None, cfg: train.Config | None = None) -> dict:
     return out
 
 
+# The short run both ways: the full run's models, batches and RL settings, few steps, one RL iteration.
+PROCESSES_RUN = dict(demos=10, play_episodes=10, sft_steps=100, wm_steps=100, val_every=50, snapshot_every=0,
+                     iterations=1, eval_episodes=16)
+
+
+def processes(out: str, procs: int = 2, threads: int = 2, repeat: int = 3) -> dict:
+    """1 process x ``threads`` threads against ``procs`` processes (torchrun, gloo) x ``threads /
+    procs`` threads, side by side: the same short ``train.py`` run made both ways into ``out/<way>``,
+    alternately ``repeat`` times; per way the median seconds of each stage and of the RL
+    iteration's rollout and update (from summary.json and metrics.jsonl), and every repeat's."""
+    flags = sum(([f"--{k.replace('_', '-')}", str(v)] for k, v in PROCESSES_RUN.items()), ["--device", "cpu"])
+    ways = {f"1x{threads}": ([sys.executable, "train.py"], threads),
+            f"{procs}x{threads // procs}": ([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                                             f"--nproc_per_node={procs}", "train.py"], threads // procs)}
+    runs = {way: [] for way in ways}
+    for rep in range(repeat):
+        for way, (cmd, n) in ways.items():
+            run = os.path.join(out, way)
+            print(f"== {way}, repeat {rep + 1}/{repeat}: {' '.join(cmd)} ... (OMP_NUM_THREADS={n})", flush=True)
+            subprocess.run(cmd + flags + ["--out", run, "--overwrite"], check=True,
+                           env={**os.environ, "OMP_NUM_THREADS": str(n)}, cwd=os.path.dirname(os.path.abspath(__file__)))
+            rl = next(r for r in map(json.loads, open(os.path.join(run, "metrics.jsonl"))) if r["stage"] == "rl")
+            runs[way].append({**json.load(open(os.path.join(run, "summary.json")))["wall_s"],
+                              "rl rollout": rl["rollout_s"], "rl update": rl["update_s"]})
+    return {"settings": PROCESSES_RUN, "repeat": repeat, "ways": {way: {
+        "processes": 1 if way.startswith("1x") else procs, "threads_each": n, "repeats": runs[way],
+        "median_s": {k: float(np.median([r[k] for r in runs[way]])) for k in runs[way][0]}}
+        for way, (_, n) in ways.items()}}
+
+
+def print_processes(res: dict) -> None:
+    ways = list(res["ways"])
+    print(f"median of {res['repeat']} (s)" + "".join(f"{w + ' (procs x threads)':>26s}" for w in ways) +
+          f"{'speed-up':>10s}")
+    for k in res["ways"][ways[0]]["median_s"]:
+        a, b = (res["ways"][w]["median_s"][k] for w in ways)
+        print(f"{k:22s}{a:26.1f}{b:26.1f}{a / b:10.2f}")
+
+
 def print_bench(res: dict) -> None:
     r, f, s, t = res["rollout_chunks_per_s"], res["fpo_update_s"], res["sim_frames_per_s_per_view"], res["sft"]
     print(f"rollout (B*G = 16 members, 2 chunks): batched {r['batched']:.1f} chunks/s, per-member loop "
@@ -838,6 +879,7 @@ COMMANDS = {
     "fidelity": "world models against the simulator: PSNR, classifier and reward AUROC vs the truth, training time",
     "gap": "imagined / world-model / simulator strips of held-out episodes (pictures/*.png)",
     "bench": "speed measured side by side in one run (bench.json)",
+    "processes": "1 process x 2 threads against 2 processes x 1 thread (torchrun) on the same short run",
 }
 
 
@@ -886,6 +928,24 @@ def main(argv=None):
             if not os.path.isfile(os.path.join(run, "summary.json")):
                 p.error(f"--runs: {run!r} is not a finished run directory (no summary.json)")
         return gather(a.runs, a.out)
+    if cmd == "processes":
+        p = argparse.ArgumentParser(prog="experiments.py processes", description=COMMANDS[cmd] + ": the full run's "
+                                    "models and RL settings, " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in
+                                                                          PROCESSES_RUN.items()))
+        p.add_argument("--procs", type=_positive("--procs"), default=2, help="processes of the parallel way (default 2)")
+        p.add_argument("--threads", type=_positive("--threads"), default=2,
+                       help="threads in all, split over the processes (default 2)")
+        p.add_argument("--repeat", type=_positive("--repeat"), default=3, help="runs of each way, alternating "
+                       "(default 3; the medians are reported)")
+        p.add_argument("--dir", default=os.path.join("runs", "processes"), help="the two runs (default runs/processes)")
+        p.add_argument("--out", default=None, help="JSON file (default DIR/processes.json)")
+        a = p.parse_args(rest)
+        if a.threads % a.procs:
+            p.error(f"--threads {a.threads} must be a multiple of --procs {a.procs}")
+        res = processes(a.dir, a.procs, a.threads, a.repeat)
+        print_processes(res)
+        train.write_json(a.out or os.path.join(a.dir, "processes.json"), res)
+        return res
     if cmd == "fidelity":
         p = argparse.ArgumentParser(prog="experiments.py fidelity", description=COMMANDS[cmd])
         p.add_argument("--runs", nargs="+", required=True, help="finished run directories, one world model each")

@@ -6,7 +6,8 @@ action head with `eq:clipped_fpo`), and the evaluation protocol (success, time, 
 
     python train.py --tiny                  # the smoke run on a CPU
     python train.py [--task laptop]         # the full run with the paper's RL defaults
-    python train.py eval --checkpoint CKPT --episodes 50
+    python train.py eval --checkpoint CKPT --eval-episodes 50
+    torchrun --standalone --nproc_per_node=K train.py ...   # K processes (parallel.py)
 
 The file reads in the order a run executes: the configuration, data, supervised training with
 checkpoint selection, Algorithm 1, closed-loop evaluation, the pipeline ``run()`` and its CLI. The
@@ -389,13 +390,13 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
         for batch in torch.randperm(n_all, generator=generator).split(minibatch):
             rows = batch[(batch >= lo) & (batch < lo + len(z))] - lo
             opt.zero_grad(set_to_none=True)
-            rho, J = torch.ones(0), torch.zeros(())
+            rho = torch.ones(0)
             if len(rows):
                 rho = fpo.fpo_ratio(loss_old[rows], loss(rows), max_log_ratio)
-                J = fpo.clipped_objective(rho, adv[rows], clip_eps) * (len(rows) / len(batch))
-                (-J).backward()
+                (-fpo.clipped_objective(rho, adv[rows], clip_eps) * (len(rows) / len(batch))).backward()
             parallel.sum_gradients(params)
-            J, rho, adv_b = parallel.total(J), parallel.cat(rho.detach()), parallel.cat(adv[rows])
+            rho, adv_b = (torch.cat(x) for x in zip(*parallel.gather([(rho.detach(), adv[rows])])))  # all rows
+            J = fpo.clipped_objective(rho, adv_b, clip_eps)
             grad_norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
             if not (torch.isfinite(J) and torch.isfinite(grad_norm)):
                 raise FloatingPointError(f"FPO epoch {epoch + 1}: objective {J.item()}, gradient norm "
