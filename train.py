@@ -100,9 +100,11 @@ class Config:
                               "model's training data", AT_LEAST_0)
     wm_sample_steps: int = _f(0, "0: a regression world model (the conditional mean); K: a generative one (flow "
                               "matching) sampled in K UniPC steps", AT_LEAST_0)
-    wm_patch: int = _f(8, "world model patch (pixels)", AT_LEAST_1)
-    wm_width: int = _f(128, "world model width", AT_LEAST_1)
-    wm_depth: int = _f(4, "world model blocks", AT_LEAST_1)
+    wm_arch: str = _f("patch", "world model network: patch (a transformer over patches) or unet (convolutional)",
+                      one_of("patch", "unet"))
+    wm_patch: int = _f(8, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
+    wm_width: int = _f(128, "world model width (unet: channels at full resolution)", AT_LEAST_1)
+    wm_depth: int = _f(4, "world model blocks (unet: per resolution)", AT_LEAST_1)
     wm_steps: int = _f(5000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
@@ -178,8 +180,9 @@ class Config:
                          cameras=self.views)
 
     def wm_config(self) -> WMConfig:
-        return WMConfig(image_size=self.latent_size, patch=self.wm_patch, width=self.wm_width, depth=self.wm_depth,
-                        cameras=self.views, generative=self.wm_sample_steps > 0, sample_steps=max(1, self.wm_sample_steps))
+        return WMConfig(image_size=self.latent_size, arch=self.wm_arch, patch=self.wm_patch, width=self.wm_width,
+                        depth=self.wm_depth, cameras=self.views, generative=self.wm_sample_steps > 0,
+                        sample_steps=max(1, self.wm_sample_steps))
 
 
 # The smoke run: a handful of laptop demonstrations and models that train in seconds.
@@ -547,8 +550,8 @@ STAGES = {
     "sft": ("sft.pt", ("seed", "latent_size", "wam_width", "wam_depth", "head_width", "head_depth", "sft_steps",
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
-    "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_patch", "wm_width", "wm_depth",
-                                       "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
+    "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_arch", "wm_patch", "wm_width",
+                                       "wm_depth", "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "resets", "goal_image", "groups", "group_size", "chunks", "gamma", "probes",
                      "clip_eps", "epochs", "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio", "reward", "lam_traj",
                      "lam_goal", "unipc_steps", "shift"), ("sft", "world_model")),
@@ -567,8 +570,10 @@ def stage_key(cfg: Config, stage: str) -> dict:
 
 
 def _manifest(out: str) -> dict:
+    """stage -> the settings recorded for it; a field recorded before it existed reads as its default."""
     path = os.path.join(out, MANIFEST)
-    return json.load(open(path)) if os.path.exists(path) else {}
+    made = json.load(open(path)) if os.path.exists(path) else {}
+    return {stage: {**stage_key(Config(), stage), **key} for stage, key in made.items()}
 
 
 def reusable(cfg: Config, stage: str) -> bool:

@@ -19,10 +19,18 @@ Two ways to train the same network (``WMConfig.generative``):
 Either way each frame is predicted as a change of the current frame (zero-initialised, so an
 untrained model is the copy-the-last-frame baseline that a trained one must beat).
 
-Tokens: one per (view, patch), holding that patch in the history and current frames (and in the
-noisy future), and one per pose (history, then future), in a pre-norm transformer; each patch token
-reads out its patch in all T_w future frames. Poses are ``[..., 7]`` = position (m) + rotation
-vector + gripper in [0, 1]; inside, the rotation becomes the continuous 6-d form (two matrix columns).
+Two networks (``WMConfig.arch``):
+
+- ``patch``: one token per (view, patch), holding that patch in the history and current frames
+  (and in the noisy future), and one per pose (history, then future), in a pre-norm transformer;
+  each patch token reads out its patch in all T_w future frames.
+- ``unet``: a convolutional U-Net per view (DIAMOND's design for pixel-space world models): the
+  history, current (and noisy future) frames stacked on the channel axis, three resolutions with
+  skips, and the poses (and tau) as one vector that scales and shifts every block's group norm
+  (adaptive group norm). Convolutions see every pixel where the transformer sees patches.
+
+Poses are ``[..., 7]`` = position (m) + rotation vector + gripper in [0, 1]; inside, the rotation
+becomes the continuous 6-d form (two matrix columns).
 """
 from __future__ import annotations
 
@@ -50,8 +58,9 @@ class WMConfig:
     pose_hz: float = 20.0  # the rate of its pose input (the WAM acts at the control rate)
     history_frames: int = 1  # past frames (1/frame_hz apart) besides the current one
     history_poses: int = 4  # past poses (1/pose_hz apart), the last one the current pose
-    width: int = 128
-    depth: int = 4
+    arch: str = "patch"  # the network: "patch" (transformer) or "unet" (module docstring)
+    width: int = 128  # patch: token width; unet: channels at full resolution (x2, x4 below)
+    depth: int = 4  # patch: transformer blocks; unet: blocks per resolution
     heads: int = 4
     generative: bool = False  # flow matching over the future frames instead of regression (module docstring)
     sample_steps: int = 4  # UniPC steps of a generative model's predict
@@ -60,9 +69,14 @@ class WMConfig:
         self.cameras = tuple(self.cameras)
         if self.sample_steps < 1:
             raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
-        if self.image_size % self.patch:
+        if self.arch not in ("patch", "unet"):
+            raise ValueError(f"arch must be 'patch' or 'unet', got {self.arch!r}")
+        if self.arch == "patch" and self.image_size % self.patch:
             raise ValueError(f"image_size {self.image_size} must be a multiple of patch {self.patch}")
-        if self.width % self.heads:
+        if self.arch == "unet" and (self.image_size % 4 or self.width % 8):
+            raise ValueError(f"a unet needs image_size a multiple of 4 and width a multiple of 8, got "
+                             f"{self.image_size} and {self.width}")
+        if self.arch == "patch" and self.width % self.heads:
             raise ValueError(f"width {self.width} must be a multiple of heads {self.heads}")
         if (self.frames * self.pose_hz / self.frame_hz) % 1:
             raise ValueError("frames * pose_hz / frame_hz must be an integer (poses per call)")
@@ -84,6 +98,65 @@ def _rotvec_to_6d(rv: torch.Tensor) -> torch.Tensor:
     return torch.cat([R[..., :, 0], R[..., :, 1]], -1)
 
 
+def _time_embedding(tau: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal features ``[B, dim]`` of flow times ``tau [B]`` in [0, 1]."""
+    half = dim // 2
+    freqs = torch.exp(-np.log(1000.0) * torch.arange(half, device=tau.device) / half)
+    ang = 1000.0 * tau.float()[:, None] * freqs
+    return torch.cat([ang.sin(), ang.cos()], -1)
+
+
+class _Block(nn.Module):
+    """A U-Net residual block: group norm, SiLU, 3x3 convolution, twice; the second norm's scale
+    and shift come from the conditioning vector (adaptive group norm)."""
+
+    def __init__(self, c_in: int, c_out: int, c_cond: int):
+        super().__init__()
+        self.norm1, self.conv1 = nn.GroupNorm(8, c_in), nn.Conv2d(c_in, c_out, 3, padding=1)
+        self.norm2, self.conv2 = nn.GroupNorm(8, c_out, affine=False), nn.Conv2d(c_out, c_out, 3, padding=1)
+        self.film = nn.Linear(c_cond, 2 * c_out)
+        self.skip = nn.Conv2d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x, c):
+        h = self.conv1(F.silu(self.norm1(x)))
+        scale, shift = self.film(c)[:, :, None, None].chunk(2, 1)
+        return self.skip(x) + self.conv2(F.silu(self.norm2(h) * (1 + scale) + shift))
+
+
+class _UNet(nn.Module):
+    """Resolutions S, S/2, S/4 with ``width`` x 1, 2, 4 channels and ``depth`` blocks each on the
+    way down and up, the skips concatenated; the output convolution starts at zero."""
+
+    def __init__(self, c_in: int, c_out: int, width: int, depth: int, c_cond: int):
+        super().__init__()
+        chans = [width, 2 * width, 4 * width]
+        self.stem = nn.Conv2d(c_in, width, 3, padding=1)
+        self.down, self.up, c = nn.ModuleList(), nn.ModuleList(), width
+        for ch in chans:
+            self.down.append(nn.ModuleList([_Block(c if i == 0 else ch, ch, c_cond) for i in range(depth)]))
+            c = ch
+        for level, ch in reversed(list(enumerate(chans))):
+            below = chans[min(level + 1, 2)]
+            self.up.append(nn.ModuleList([_Block((below + ch) if i == 0 else ch, ch, c_cond) for i in range(depth)]))
+        self.out = nn.Sequential(nn.GroupNorm(8, width), nn.SiLU(), nn.Conv2d(width, c_out, 3, padding=1))
+        nn.init.zeros_(self.out[-1].weight)
+        nn.init.zeros_(self.out[-1].bias)
+
+    def forward(self, x, c):
+        h, skips = self.stem(x), []
+        for level, blocks in enumerate(self.down):
+            h = F.avg_pool2d(h, 2) if level else h
+            for block in blocks:
+                h = block(h, c)
+            skips.append(h)
+        for level, blocks in zip(reversed(range(len(self.up))), self.up):
+            skip = skips.pop()
+            h = torch.cat([F.interpolate(h, scale_factor=2) if h.shape[-1] != skip.shape[-1] else h, skip], 1)
+            for block in blocks:
+                h = block(h, c)
+        return self.out(h)
+
+
 class ActionConditionedWorldModel(nn.Module):
     """W_phi0 of `eq:world-consequence`."""
 
@@ -91,10 +164,19 @@ class ActionConditionedWorldModel(nn.Module):
         super().__init__()
         self.config = cfg = config or WMConfig()
         V, p = len(cfg.cameras), cfg.patch
-        self.n_patch = V * (cfg.image_size // p) ** 2
         n_pose = cfg.history_poses + cfg.future_poses
         self.register_buffer("pos_mean", torch.zeros(3))
         self.register_buffer("pos_std", torch.ones(3))
+        if cfg.arch == "unet":
+            c_cond = 4 * cfg.width
+            self.cond = nn.Sequential(nn.Linear(n_pose * 10, c_cond), nn.SiLU(), nn.Linear(c_cond, c_cond))
+            self.view_emb = nn.Parameter(torch.zeros(V, c_cond))
+            if cfg.generative:
+                self.time = nn.Sequential(nn.Linear(c_cond, c_cond), nn.SiLU(), nn.Linear(c_cond, c_cond))
+            self.unet = _UNet((1 + cfg.history_frames + cfg.frames * cfg.generative) * 3, cfg.frames * 3, cfg.width,
+                              cfg.depth, c_cond)
+            return
+        self.n_patch = V * (cfg.image_size // p) ** 2
         self.patch_in = nn.Linear((1 + cfg.history_frames) * 3 * p * p, cfg.width)
         if cfg.generative:
             self.noisy_in = nn.Linear(cfg.frames * 3 * p * p, cfg.width)
@@ -172,16 +254,20 @@ class ActionConditionedWorldModel(nn.Module):
         p, n = cfg.patch, cfg.image_size // cfg.patch
         poses = torch.cat([self._poses(poses_history, cfg.history_poses, "poses_history", B),
                            self._poses(poses_future, cfg.future_poses, "poses_future", B)], 1)
+        if cfg.arch == "unet":
+            c = self.cond(poses.flatten(1))[:, None] + self.view_emb  # [B, V, c_cond]
+            if cfg.generative:
+                c = c + self.time(_time_embedding(tau, c.shape[-1]))[:, None]
+            frames = torch.cat([x] + ([z] if cfg.generative else []), 1)  # [B, T, V, 3, S, S]
+            delta = self.unet(frames.transpose(1, 2).reshape(B * V, -1, S, S), c.reshape(B * V, -1))
+            return (x[:, -1:] + delta.reshape(B, V, cfg.frames, C, S, S).transpose(1, 2)).clamp(-1.0, 1.0)
 
         def tokens(frames):  # [B, T, V, C, S, S] -> one token per (view, patch) through time
             return frames.reshape(B, -1, V, C, n, p, n, p).permute(0, 2, 4, 6, 1, 3, 5, 7).reshape(B, V * n * n, -1)
 
         patch = self.patch_in(tokens(x))
         if cfg.generative:
-            half = cfg.width // 2
-            freqs = torch.exp(-np.log(1000.0) * torch.arange(half, device=x.device) / half)
-            ang = 1000.0 * tau.float()[:, None] * freqs
-            patch = patch + self.noisy_in(tokens(z)) + self.time(torch.cat([ang.sin(), ang.cos()], -1))[:, None]
+            patch = patch + self.noisy_in(tokens(z)) + self.time(_time_embedding(tau, cfg.width))[:, None]
         h = torch.cat([patch, self.pose_in(poses)], 1) + self.pos_emb
         h = self.norm(self.blocks(h))[:, : self.n_patch]
         delta = self.out(h).reshape(B, V, n, n, cfg.frames, C, p, p).permute(0, 4, 1, 5, 2, 6, 3, 7)

@@ -260,6 +260,20 @@ def test_init_from_shares_only_the_stages_that_match(finished, tmp_path):
     assert json.load(open(out / "stages.json"))["rl"]["rl_lr"] == 1e-2
 
 
+def test_a_setting_recorded_before_it_existed_reads_as_its_default(finished, tmp_path):
+    out = tmp_path / "old"
+    shutil.copytree(finished, out)
+    made = json.load(open(out / "stages.json"))
+    # As a run made before --wm-arch existed recorded its stages:
+    assert [stage for stage, key in made.items() if key.pop("wm_arch", None)] == ["world_model", "rl"]
+    (out / "stages.json").write_text(json.dumps(made))
+    before = (out / "world_model.pt").read_bytes()
+    train.run(replace(MICRO, out=str(out)), resume=True)
+    assert (out / "world_model.pt").read_bytes() == before  # reused, not retrained
+    with pytest.raises(ValueError, match=r"world_model.pt was made with --wm-arch 'patch'; this run asks for 'unet'"):
+        train.run(replace(MICRO, out=str(out), wm_arch="unet"), resume=True)
+
+
 def test_a_broken_episode_file_is_named_on_resume(finished, tmp_path):
     out = tmp_path / "broken"
     shutil.copytree(finished, out)

@@ -4,6 +4,7 @@ import torch
 from world_model import ActionConditionedWorldModel, WMConfig, _rotvec_to_6d
 
 TINY = WMConfig(image_size=16, patch=8, width=32, depth=1, heads=2)
+UNET = WMConfig(image_size=16, arch="unet", width=8, depth=1)
 
 
 def inputs(B=2, seed=0, size=16):
@@ -54,8 +55,9 @@ def test_freeze():
     assert not model.predict(frames, ph, pf).requires_grad
 
 
-def test_one_training_step_lowers_the_loss():
-    model = trained_a_little()
+@pytest.mark.parametrize("arch", ["patch", "unet"])
+def test_one_training_step_lowers_the_loss(arch):
+    model = trained_a_little() if arch == "patch" else ActionConditionedWorldModel(UNET)
     frames, ph, pf = inputs(B=4)
     target = torch.rand(4, 8, 2, 3, 16, 16, generator=torch.Generator().manual_seed(9)) * 255
     batch = dict(images=frames, poses_history=ph, poses_future=pf, target=target)
@@ -138,3 +140,37 @@ def test_a_regression_model_ignores_the_generator_and_a_generative_one_trains():
     loss.backward()
     opt.step()
     assert gen.loss(batch, torch.Generator().manual_seed(3)).item() < loss.item()
+
+
+@pytest.mark.parametrize("generative", [False, True])
+def test_the_unet_starts_as_the_copy_baseline_and_uses_every_input(generative):
+    cfg = WMConfig(image_size=16, arch="unet", width=8, depth=1, generative=generative, sample_steps=2)
+    frames, ph, pf = inputs()
+    g = torch.Generator().manual_seed(0)
+    untrained = ActionConditionedWorldModel(cfg)
+    video = untrained.predict(frames, ph, pf, g)
+    assert video.shape == (2, 8, 2, 3, 16, 16) and torch.allclose(video, frames[:, -1:].expand_as(video), atol=1e-3)
+    torch.manual_seed(0)
+    model = ActionConditionedWorldModel(cfg)
+    with torch.no_grad():
+        model.unet.out[-1].weight.normal_(0, 0.05)
+    model.freeze()
+    base = model.predict(frames, ph, pf, torch.Generator().manual_seed(0))
+    old_frame, future, view = frames.clone(), pf.clone(), frames.clone()
+    old_frame[:, 0] = 255 - old_frame[:, 0]
+    future[:, -1, :3] += 0.3
+    view[:, :, 1] = 255 - view[:, :, 1]  # only the second view changes
+    for changed in (model.predict(old_frame, ph, pf, torch.Generator().manual_seed(0)),
+                    model.predict(frames, ph, future, torch.Generator().manual_seed(0))):
+        assert (changed - base).abs().max() > 1e-3
+    other = model.predict(view, ph, pf, torch.Generator().manual_seed(0))
+    assert torch.allclose(other[:, :, 0], base[:, :, 0], atol=1e-4)  # views are predicted one by one
+
+
+def test_the_unet_checks_its_sizes():
+    with pytest.raises(ValueError, match="multiple of 4"):
+        WMConfig(image_size=18, arch="unet", width=8)
+    with pytest.raises(ValueError, match="width a multiple of 8"):
+        WMConfig(image_size=16, arch="unet", width=12)
+    with pytest.raises(ValueError, match="arch must be"):
+        WMConfig(arch="resnet")
