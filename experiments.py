@@ -277,8 +277,8 @@ def world_models(runs: list, out: str | None, groups: int = 16, group_size: int 
     models, top = {}, {}
     for run in runs:
         r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy)
-        cfg = json.load(open(os.path.join(run, "config.json")))
-        if all(cfg.get(k) == v for k, v in default.items()):
+        cfg = {**asdict(train.Config()), **json.load(open(os.path.join(run, "config.json")))}  # older: defaults
+        if all(cfg[k] == v for k, v in default.items()):
             top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
                    "copy_psnr_changing_db": r["psnr_copy_last_changed"],
                    "auroc_classifier_vs_truth": r["sft"]["auroc_classifier_vs_truth"],
@@ -474,6 +474,29 @@ def q2_table(summary: dict) -> str:
         t = "-" if p["mean_control_steps"] is None else f"{p['mean_control_steps'] / hz:.1f} / {p['median_control_steps'] / hz:.1f}"
         lines.append(f"{arm:12s} {p['success_rate']:8.1%} {ci:>13s} {p['successes']:4d}/{p['episodes']:<4d}  {seeds:22s} {t:>21s}")
     return "\n".join(lines)
+
+
+def truth_curve(run: str) -> dict:
+    """The RL stage of ``run`` replayed (the same settings, models and seeds, so the same updates)
+    into ``run/truth_curve/``, with the true success of every iteration's rollouts: the simulator
+    executes each member's actions from its reset state (``sim_outcomes``). With a learned world
+    model it shows when the model's reward and the truth part ways (``run/truth_curve.json``)."""
+    cfg, wm, train_eps = load_run(run)
+    sub = replace(cfg, out=os.path.join(run, "truth_curve"))
+    os.makedirs(sub.out, exist_ok=True)
+
+    def on_rollout(roll, resets):
+        return {"true_success": float(sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size).mean())}
+
+    train.rl_stage(sub, train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device), wm,
+                   rollout.resets_from(train_eps), train.Log(sub.out), resume=True, on_rollout=on_rollout)
+    last = {r["iteration"]: r for r in read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
+    out = {"run": run, "curve": [{k: last[i][k] for k in ("iteration", "reward", "r_goal", "motion", "true_success")}
+                                 for i in sorted(last)]}
+    train.write_json(os.path.join(run, "truth_curve.json"), out)
+    for r in out["curve"]:
+        print(f"iteration {r['iteration']:3d}  goal reward {r['r_goal']:8.1f}  true success {r['true_success']:.3f}")
+    return out
 
 
 # ------------------------------------------------------------------------------------ Q3
@@ -879,6 +902,7 @@ COMMANDS = {
     "fidelity": "world models against the simulator: PSNR, classifier and reward AUROC vs the truth, training time",
     "gap": "imagined / world-model / simulator strips of held-out episodes (pictures/*.png)",
     "bench": "speed measured side by side in one run (bench.json)",
+    "curve": "a run's RL replayed with the true success of every iteration's rollouts (truth_curve.json)",
     "processes": "1 process x 2 threads against 2 processes x 1 thread (torchrun) on the same short run",
 }
 
@@ -993,6 +1017,8 @@ def main(argv=None):
         return res
     if cmd == "q1":
         return q1(a.run, a.inits, a.per_init, a.chunks)
+    if cmd == "curve":
+        return truth_curve(a.run)
     if cmd == "q4":
         return q4(a.run, a.groups, a.group_size)
     if cmd == "gap":

@@ -150,3 +150,12 @@ def test_q2_writes_three_arms_per_trial(tmp_path):
     assert table["runs"][1]["settings"] == {"world_model": "sim"}
     assert table["runs"][1]["config"]["wm_patch"] == train.Config().wm_patch
     assert all(c["sim_success"] is not None for c in table["runs"][1]["curve"])
+
+
+def test_the_truth_curve_replays_the_run(micro_run):
+    res = experiments.truth_curve(micro_run)
+    original = {r["iteration"]: r for r in experiments.read_metrics(os.path.join(micro_run, "metrics.jsonl"), "rl")}
+    assert [r["iteration"] for r in res["curve"]] == list(range(1, MICRO.iterations + 1))
+    assert all(r["reward"] == original[r["iteration"]]["reward"] for r in res["curve"])  # the same updates
+    assert all(0 <= r["true_success"] <= 1 for r in res["curve"])
+    assert json.load(open(os.path.join(micro_run, "truth_curve.json"))) == res
