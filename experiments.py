@@ -9,7 +9,8 @@ next to them; nothing in the method imports this file.
     python experiments.py q2 --seeds 0 1 2
     python experiments.py q3 --run runs/laptop
     python experiments.py q4 --run runs/laptop
-    python experiments.py fidelity --run runs/laptop
+    python experiments.py fidelity --runs runs/laptop
+    python experiments.py curve --run runs/laptop
     python experiments.py gap --run runs/laptop
     python experiments.py bench --run runs/laptop
     python experiments.py processes
@@ -476,11 +477,12 @@ def q2_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def truth_curve(run: str) -> dict:
+def truth_curve(run: str, path: str | None = None) -> dict:
     """The RL stage of ``run`` replayed (the same settings, models and seeds, so the same updates)
     into ``run/truth_curve/``, with the true success of every iteration's rollouts: the simulator
     executes each member's actions from its reset state (``sim_outcomes``). With a learned world
-    model it shows when the model's reward and the truth part ways (``run/truth_curve.json``)."""
+    model it shows when the model's reward and the truth part ways (``path``, default
+    ``run/truth_curve.json``)."""
     cfg, wm, train_eps = load_run(run)
     sub = replace(cfg, out=os.path.join(run, "truth_curve"))
     os.makedirs(sub.out, exist_ok=True)
@@ -493,7 +495,7 @@ def truth_curve(run: str) -> dict:
     last = {r["iteration"]: r for r in read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
     out = {"run": run, "curve": [{k: last[i][k] for k in ("iteration", "reward", "r_goal", "motion", "true_success")}
                                  for i in sorted(last)]}
-    train.write_json(os.path.join(run, "truth_curve.json"), out)
+    train.write_json(path or os.path.join(run, "truth_curve.json"), out)
     for r in out["curve"]:
         print(f"iteration {r['iteration']:3d}  goal reward {r['r_goal']:8.1f}  true success {r['true_success']:.3f}")
     return out
@@ -1005,6 +1007,8 @@ def main(argv=None):
         p.add_argument("--episodes", type=_positive("--episodes"), default=2, help="held-out episodes (default 2)")
     if cmd == "bench":
         p.add_argument("--out", default=None, help="JSON file (default RUN/bench.json, runs/bench.json without --run)")
+    if cmd == "curve":
+        p.add_argument("--out", default=None, help="JSON file (default RUN/truth_curve.json)")
     a = p.parse_args(rest)
     if a.run is not None and not os.path.isfile(os.path.join(a.run, "config.json")):
         p.error(f"--run {a.run!r}: not a run directory (no config.json)")
@@ -1018,7 +1022,7 @@ def main(argv=None):
     if cmd == "q1":
         return q1(a.run, a.inits, a.per_init, a.chunks)
     if cmd == "curve":
-        return truth_curve(a.run)
+        return truth_curve(a.run, a.out)
     if cmd == "q4":
         return q4(a.run, a.groups, a.group_size)
     if cmd == "gap":
