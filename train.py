@@ -14,9 +14,8 @@ checkpoint selection, Algorithm 1, closed-loop evaluation, the pipeline ``run()`
 experiments of the Results section (success classifier, Q1-Q4, benchmark, figures) live in
 experiments.py, which nothing here imports.
 
-Seeds: demonstrations use simulator seeds DEMO_SEED + i, the world model's play data PLAY_SEED + i,
-extra RL reset states (--resets) RESET_SEED + i, the SFT policy's executions (--policy-episodes)
-POLICY_SEED + i, evaluation EVAL_SEED + i by default; the ranges never overlap, so evaluation is held out.
+Simulator seeds: demonstrations DEMO_SEED + i, play data PLAY_SEED + i, reset states (--resets)
+RESET_SEED + i, SFT-policy executions POLICY_SEED + i, evaluation EVAL_SEED + i: disjoint (held out).
 """
 from __future__ import annotations
 
@@ -607,8 +606,8 @@ def _run_files(out: str) -> list:
 
 
 def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -> None:
-    """The run directory: a fresh run refuses one that holds a run unless ``overwrite``;
-    ``init_from`` links in the stage files of another run that match this run's settings."""
+    """The run directory: a fresh run refuses one holding a run unless ``overwrite``; ``init_from`` links
+    in another run's stage files of this run's settings (rl.pt if <= --iterations, else RL replays)."""
     existing = _run_files(cfg.out)
     parallel.barrier()  # every process has looked before rank 0 changes anything
     if existing and not resume:
@@ -620,8 +619,9 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
     os.makedirs(cfg.out, exist_ok=True)
     made = _manifest(init_from) if init_from and parallel.is_main() else {}
     for stage, (name, _, _) in STAGES.items():
-        if made.get(stage) == stage_key(cfg, stage) and os.path.exists(os.path.join(init_from, name)) \
-                and not os.path.exists(os.path.join(cfg.out, name)):
+        src = os.path.join(init_from or "", name)
+        if made.get(stage) == stage_key(cfg, stage) and os.path.exists(src) and not os.path.exists(os.path.join(
+                cfg.out, name)) and (stage != "rl" or read_checkpoint(src, WorldActionModel)["iteration"] <= cfg.iterations):
             for f in [name] + [f for f in os.listdir(init_from) if stage == "sft" and f.startswith("sft_step")]:
                 _link(os.path.join(init_from, f), os.path.join(cfg.out, f))
             record_stage(cfg, stage)

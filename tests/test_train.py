@@ -260,6 +260,19 @@ def test_init_from_shares_only_the_stages_that_match(finished, tmp_path):
     assert json.load(open(out / "stages.json"))["rl"]["rl_lr"] == 1e-2
 
 
+def test_init_from_a_longer_rl_run_replays_its_first_iterations(finished, tmp_path):
+    out = tmp_path / "short"
+    train.run(replace(MICRO, out=str(out), iterations=1), init_from=str(finished))
+    assert os.stat(out / "sft.pt").st_ino == os.stat(finished / "sft.pt").st_ino
+    assert os.stat(out / "rl.pt").st_ino != os.stat(finished / "rl.pt").st_ino
+
+    def rl_rows(run):
+        return [{k: v for k, v in json.loads(line).items() if k not in ("rollout_s", "update_s")}
+                for line in open(run / "metrics.jsonl") if '"stage": "rl"' in line]
+
+    assert rl_rows(out) == rl_rows(finished)[:1]
+
+
 def test_a_setting_recorded_before_it_existed_reads_as_its_default(finished, tmp_path):
     out = tmp_path / "old"
     shutil.copytree(finished, out)
