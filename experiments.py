@@ -46,6 +46,11 @@ def load_run(run: str):
     return cfg, wm, train.split(ur5.load_episodes(os.path.join(run, "demos.npz")))[0]
 
 
+def run_settings(run: str) -> dict:
+    """A run's config.json as a dict; a field it lacks came later, at the default it had then: today's."""
+    return {**asdict(train.Config()), **json.load(open(os.path.join(run, "config.json")))}
+
+
 def read_metrics(path: str, stage: str | None = None) -> list:
     """The records of a ``metrics.jsonl`` (of one ``stage``), skipping lines torn by a kill."""
     rows, torn = [], 0
@@ -278,8 +283,7 @@ def world_models(runs: list, out: str | None, groups: int = 16, group_size: int 
     models, top = {}, {}
     for run in runs:
         r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy)
-        cfg = {**asdict(train.Config()), **json.load(open(os.path.join(run, "config.json")))}  # older: defaults
-        if all(cfg[k] == v for k, v in default.items()):
+        if all(run_settings(run)[k] == v for k, v in default.items()):
             top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
                    "copy_psnr_changing_db": r["psnr_copy_last_changed"],
                    "auroc_classifier_vs_truth": r["sft"]["auroc_classifier_vs_truth"],
@@ -646,8 +650,8 @@ def gather(runs: list, out: str) -> dict:
     first, its RL curve (reward, true success with the simulator as W, clip fraction, approx KL)
     and the per-trial outcomes of its evaluations."""
     base, rows = None, []
-    for run in runs:  # a field a run's config lacks came later, at the default it had then: today's
-        cfg = {**asdict(train.Config()), **json.load(open(os.path.join(run, "config.json")))}
+    for run in runs:
+        cfg = run_settings(run)
         base = base or cfg
         curve = read_metrics(os.path.join(run, "metrics.jsonl"), "rl")
         last = {r["iteration"]: r for r in curve}  # a resumed run may repeat an iteration
@@ -848,12 +852,12 @@ def processes(out: str, procs: int = 2, threads: int = 2, repeat: int = 3) -> di
     alternately ``repeat`` times; per way the median seconds of each stage and of the RL
     iteration's rollout and update (from summary.json and metrics.jsonl), and every repeat's."""
     flags = sum(([f"--{k.replace('_', '-')}", str(v)] for k, v in PROCESSES_RUN.items()), ["--device", "cpu"])
-    ways = {f"1x{threads}": ([sys.executable, "train.py"], threads),
+    ways = {f"1x{threads}": ([sys.executable, "train.py"], 1, threads),
             f"{procs}x{threads // procs}": ([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                                             f"--nproc_per_node={procs}", "train.py"], threads // procs)}
+                                             f"--nproc_per_node={procs}", "train.py"], procs, threads // procs)}
     runs = {way: [] for way in ways}
     for rep in range(repeat):
-        for way, (cmd, n) in ways.items():
+        for way, (cmd, _, n) in ways.items():
             run = os.path.join(out, way)
             print(f"== {way}, repeat {rep + 1}/{repeat}: {' '.join(cmd)} ... (OMP_NUM_THREADS={n})", flush=True)
             subprocess.run(cmd + flags + ["--out", run, "--overwrite"], check=True,
@@ -862,9 +866,9 @@ def processes(out: str, procs: int = 2, threads: int = 2, repeat: int = 3) -> di
             runs[way].append({**json.load(open(os.path.join(run, "summary.json")))["wall_s"],
                               "rl rollout": rl["rollout_s"], "rl update": rl["update_s"]})
     return {"settings": PROCESSES_RUN, "repeat": repeat, "ways": {way: {
-        "processes": 1 if way.startswith("1x") else procs, "threads_each": n, "repeats": runs[way],
-        "median_s": {k: float(np.median([r[k] for r in runs[way]])) for k in runs[way][0]}}
-        for way, (_, n) in ways.items()}}
+        "processes": k, "threads_each": n, "repeats": runs[way],
+        "median_s": {key: float(np.median([r[key] for r in runs[way]])) for key in runs[way][0]}}
+        for way, (_, k, n) in ways.items()}}
 
 
 def print_processes(res: dict) -> None:

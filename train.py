@@ -436,8 +436,8 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     extra = {"motion": (acts[..., 1:, :6] - acts[..., :-1, :6]).abs().sum(-1).mean().item()}
     extra.update({} if roll.sim_success is None else {"sim_success": parallel.cat(roll.sim_success).float().mean().item()})
     extra.update({} if on_rollout is None else on_rollout(roll, chosen[part.start: part.stop]))
-    return {"iteration": it + 1, **{k: parallel.cat(getattr(roll, n)).mean().item() for k, n in (
-                ("r_traj", "r_traj"), ("r_goal", "r_goal"), ("reward", "rewards"))},
+    return {"iteration": it + 1, "r_traj": parallel.cat(roll.r_traj).mean().item(),
+            "r_goal": parallel.cat(roll.r_goal).mean().item(), "reward": parallel.cat(roll.rewards).mean().item(),
             "adv_mean": adv.mean().item(), "adv_std": adv.std().item(), "adv_abs_max": adv.abs().max().item(),
             **stats, **extra, "rollout_s": t1 - t0, "update_s": t2 - t1}, roll
 
@@ -495,7 +495,7 @@ def evaluate(wam: WorldActionModel, task: str, episodes: int, first_seed: int, *
             for _ in range(max(1, min(pool, len(mine))))]
     results, start = [], time.time()
     for w0 in range(0, len(mine), len(envs)):
-        seeds = list(range(first_seed + mine.start + w0, first_seed + mine.start + min(w0 + len(envs), len(mine))))
+        seeds = [first_seed + i for i in mine[w0: w0 + len(envs)]]
         obs = [envs[i].reset(s) for i, s in enumerate(seeds)]
         steps, done = [0] * len(seeds), [False] * len(seeds)
         for _ in range(envs[0].max_chunks):

@@ -149,7 +149,7 @@ class _UNet(nn.Module):
             for block in blocks:
                 h = block(h, c)
             skips.append(h)
-        for level, blocks in zip(reversed(range(len(self.up))), self.up):
+        for blocks in self.up:
             skip = skips.pop()
             h = torch.cat([F.interpolate(h, scale_factor=2) if h.shape[-1] != skip.shape[-1] else h, skip], 1)
             for block in blocks:
