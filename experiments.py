@@ -192,6 +192,18 @@ def auroc(scores, labels) -> float:
     return float(greater / (len(pos) * len(neg)))
 
 
+def bootstrap_ci(statistic, score: np.ndarray, truth: np.ndarray, resamples: int = 2000, seed: int = 0) -> list:
+    """95% percentile interval of ``statistic(score, truth)`` (arrays ``[B, G]``) when the B reset
+    states are resampled with replacement: rollouts from one state are not independent trials, so
+    the state, not the rollout, is the unit. Resamples where the statistic is undefined (one
+    outcome only) are dropped."""
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, len(truth), (resamples, len(truth)))
+    vals = np.array([statistic(score[r], truth[r]) for r in rows], float)
+    vals = vals[~np.isnan(vals)]
+    return [float(np.quantile(vals, 0.025)), float(np.quantile(vals, 0.975))] if len(vals) else [float("nan")] * 2
+
+
 def held_out_resets(task: str, count: int, first_seed: int, image_size: int, cameras, goals: bool = True) -> list:
     """Reset states of UR5Sim seeds first_seed.. (never used for training); with ``goals`` the goal
     image is the final frame of the expert from that state (privileged, simulator only)."""
@@ -242,7 +254,8 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     the held-out play episodes against copying the last frame, and on rollouts of the run's SFT
     policy and of an RL policy (``rl_policy``, default the run's ``rl.pt``) from held-out states
     the success classifier on the predicted final frames and each reward term against the truth
-    (the simulator executing the same actions), plus the wall time it took to train.
+    (the simulator executing the same actions), each AUROC with a 95% interval over reset states
+    (``bootstrap_ci``) and the per-rollout data behind it, plus the wall time it took to train.
     ``sample_steps`` overrides a generative model's UniPC steps."""
     cfg, wm, _ = load_run(run)
     if sample_steps:
@@ -261,13 +274,19 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
                                            num_steps=cfg.unipc_steps, shift=cfg.shift)
         truth = sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size)
         prob = model_success(clf, roll, resets).numpy()
-        res[policy] = {"policy": path, "auroc_classifier_vs_truth": auroc(prob, truth),
-                       "classifier_success": float((prob > 0.5).mean()),
-                       "true_success": float(truth.mean()), "reward": rank_terms(roll, truth, cfg)}
-        print(f"   {policy}: classifier on predicted final frames vs truth AUROC "
-              f"{res[policy]['auroc_classifier_vs_truth']:.3f} (classifier success {res[policy]['classifier_success']:.2f}, "
-              f"true {res[policy]['true_success']:.2f}); combined reward vs truth AUROC within groups "
-              f"{res[policy]['reward']['combined']['auroc_within_groups']:.3f}", flush=True)
+        terms = rank_terms(roll, truth, cfg)
+        combined = np.array(terms["combined"]["return"])
+        r = res[policy] = {"policy": path, "auroc_classifier_vs_truth": auroc(prob, truth),
+                           "auroc_classifier_ci95": bootstrap_ci(auroc, prob, truth),
+                           "classifier_success": float((prob > 0.5).mean()), "true_success": float(truth.mean()),
+                           "classifier_prob": prob.tolist(), "truth": truth.tolist(), "reward": terms,
+                           "auroc_reward_ci95": bootstrap_ci(lambda s, y: _within_groups(s, y)[0], combined, truth)}
+        ci = lambda v: f"[{v[0]:.2f}, {v[1]:.2f}]"  # noqa: E731
+        print(f"   {policy}: classifier on predicted final frames vs truth AUROC {r['auroc_classifier_vs_truth']:.3f} "
+              f"{ci(r['auroc_classifier_ci95'])} (classifier success {r['classifier_success']:.2f}, true "
+              f"{r['true_success']:.2f}, {int(truth.sum())} successes); combined reward vs truth AUROC within groups "
+              f"{terms['combined']['auroc_within_groups']:.3f} {ci(r['auroc_reward_ci95'])} "
+              f"({terms['combined']['groups_with_both']} groups with both outcomes)", flush=True)
     res["train_s"] = sum(r["seconds"] for r in read_metrics(os.path.join(run, "metrics.jsonl"), "wall")
                          if r["name"] == "world model")
     res["sample_steps"] = wm.config.sample_steps if wm.config.generative else 0

@@ -65,6 +65,8 @@ def test_fidelity_and_gap_pictures(micro_run, tmp_path):
     assert json.load(open(os.path.join(micro_run, "fidelity.json"))) == json.loads(json.dumps(res))
     for policy in ("sft", "rl"):
         assert 0 <= res[policy]["true_success"] <= 1 and set(res[policy]["reward"]) == {"traj", "goal", "combined"}
+        assert np.shape(res[policy]["classifier_prob"]) == np.shape(res[policy]["truth"]) == (2, 2)
+        assert len(res[policy]["auroc_classifier_ci95"]) == len(res[policy]["auroc_reward_ci95"]) == 2
     paths = experiments.gap(micro_run, "rl.pt", episodes=1)
     assert paths and all(os.path.getsize(p) > 0 and os.path.basename(p).startswith("rl_ep0_chunk") for p in paths)
 
@@ -98,6 +100,20 @@ def test_figure_ticks_are_round_and_inside_the_range():
 def test_auroc_by_hand():
     assert experiments.auroc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == 0.75
     assert experiments.auroc([1, 1], [0, 1]) == 0.5 and np.isnan(experiments.auroc([1, 2], [1, 1]))
+
+
+def test_bootstrap_interval_resamples_states():
+    truth = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 0], [1, 1, 0]], bool)
+    assert experiments.bootstrap_ci(experiments.auroc, truth.astype(float), truth) == [1.0, 1.0]
+    assert experiments.bootstrap_ci(experiments.auroc, -truth.astype(float), truth) == [0.0, 0.0]
+    assert np.isnan(experiments.bootstrap_ci(experiments.auroc, np.zeros((4, 3)), np.zeros((4, 3), bool))).all()
+    score = np.random.default_rng(1).random((4, 3)) + 0.3 * truth
+    lo, hi = experiments.bootstrap_ci(experiments.auroc, score, truth)
+    assert 0 <= lo <= experiments.auroc(score, truth) <= hi <= 1 and lo < hi
+    assert experiments.bootstrap_ci(experiments.auroc, score, truth) == [lo, hi]  # seeded
+    # a statistic of one state only sees resamples of that state's rows: never a mixed row
+    one = experiments.bootstrap_ci(lambda s, y: float(len({tuple(r) for r in y})), score, truth)
+    assert 1 <= one[0] <= one[1] <= 4
 
 
 def test_a_torn_metrics_line_is_completed_and_skipped(tmp_path, capsys):
