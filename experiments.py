@@ -249,19 +249,27 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
 
 
 def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int | None = None,
-             rl_policy: str | None = None) -> dict:
+             rl_policy: str | None = None, clips_from: str | None = None) -> dict:
     """How far a run's world model tracks the simulator (``fidelity.json``): PSNR on the clips of
     the held-out play episodes against copying the last frame, and on rollouts of the run's SFT
     policy and of an RL policy (``rl_policy``, default the run's ``rl.pt``) from held-out states
     the success classifier on the predicted final frames and each reward term against the truth
     (the simulator executing the same actions), each AUROC with a 95% interval over reset states
     (``bootstrap_ci``) and the per-rollout data behind it, plus the wall time it took to train.
-    ``sample_steps`` overrides a generative model's UniPC steps."""
+    ``sample_steps`` overrides a generative model's UniPC steps. ``clips_from`` (a run of the same
+    task, image size and cameras) adds the PSNR on that run's held-out play clips as well, so that
+    models trained on different play data can be compared on the same clips."""
     cfg, wm, _ = load_run(run)
     if sample_steps:
         wm.config.sample_steps = sample_steps
     play_val = train.split(ur5.load_episodes(os.path.join(run, "play.npz")))[1]
     res = psnr_table(wm, rollout.Chunks(play_val, cfg.wam_config(), wm.config))
+    if clips_from:
+        other = train.split(ur5.load_episodes(os.path.join(clips_from, "play.npz")))[1]
+        res["common_clips"] = {"run": clips_from, **psnr_table(wm, rollout.Chunks(other, cfg.wam_config(), wm.config))}
+        c = res["common_clips"]
+        print(f"world model PSNR on the {c['clips']} held-out play clips of {clips_from}: on the changing pixels "
+              f"{c['psnr_model_changed']:.2f} vs copy-last-frame {c['psnr_copy_last_changed']:.2f} dB", flush=True)
     db = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731  (None: no pixel changed)
     print(f"world model PSNR on {res['clips']} held-out play clips {db(res['psnr_model'])} dB vs copy-last-frame "
           f"{db(res['psnr_copy_last'])} dB; on the {res['changed_fraction']:.1%} of pixels that change "
@@ -295,13 +303,13 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
 
 
 def world_models(runs: list, out: str | None, groups: int = 16, group_size: int = 16, sample_steps=None,
-                 rl_policy: str | None = None) -> dict:
+                 rl_policy: str | None = None, clips_from: str | None = None) -> dict:
     """``fidelity`` of several runs' world models in one JSON; the top-level keys are those of the
     run whose world-model settings are train.py's defaults (the model a plain run trains)."""
     default = {k: v for k, v in train.stage_key(train.Config(), "world_model").items() if k.startswith(("wm_", "policy"))}
     models, top = {}, {}
     for run in runs:
-        r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy)
+        r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy, clips_from)
         if all(run_settings(run)[k] == v for k, v in default.items()):
             top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
                    "copy_psnr_changing_db": r["psnr_copy_last_changed"],
@@ -1004,12 +1012,20 @@ def main(argv=None):
         p.add_argument("--group-size", type=_positive("--group-size"), default=16, help="rollouts per state (default 16)")
         p.add_argument("--rl-policy", default=None, help="the RL policy whose rollouts are judged (default: each run's "
                        "rl.pt), e.g. one trained with the simulator as world model, the same for every world model")
+        p.add_argument("--clips-from", default=None, help="also the PSNR on this run's held-out play clips (same "
+                       "task, image size and cameras), to compare models trained on different play data")
         p.add_argument("--out", default=None, help="one JSON of all the runs (e.g. results/world_model_laptop.json)")
         a = p.parse_args(rest)
-        for run in a.runs:
+        for run in a.runs + ([a.clips_from] if a.clips_from else []):
             if not os.path.isfile(os.path.join(run, "summary.json")):
-                p.error(f"--runs: {run!r} is not a finished run directory (no summary.json)")
-        return world_models(a.runs, a.out, a.groups, a.group_size, a.sample_steps, a.rl_policy)
+                p.error(f"--runs/--clips-from: {run!r} is not a finished run directory (no summary.json)")
+        if a.clips_from:
+            keys = ("task", "image_size", "cameras")
+            theirs = {k: run_settings(a.clips_from)[k] for k in keys}
+            for run in a.runs:
+                if {k: run_settings(run)[k] for k in keys} != theirs:
+                    p.error(f"--clips-from: {a.clips_from!r} was made with {theirs}, {run!r} is not")
+        return world_models(a.runs, a.out, a.groups, a.group_size, a.sample_steps, a.rl_policy, a.clips_from)
     p = argparse.ArgumentParser(prog=f"experiments.py {cmd}", description=COMMANDS[cmd])
     p.add_argument("--run", required=cmd != "bench", default=None, help="a finished run directory of 'python train.py'"
                    + (" (default: untrained models, no sampler row)" if cmd == "bench" else ""))

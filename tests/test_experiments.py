@@ -60,8 +60,11 @@ def test_q3_and_q4_write_their_files(micro_run):
 
 
 def test_fidelity_and_gap_pictures(micro_run, tmp_path):
-    res = experiments.world_models([micro_run], str(tmp_path / "wm.json"), groups=2, group_size=2)["models"][micro_run]
+    res = experiments.world_models([micro_run], str(tmp_path / "wm.json"), groups=2, group_size=2,
+                                   clips_from=micro_run)["models"][micro_run]
     assert res["clips"] > 0 and res["psnr_model"] > 0 and res["train_s"] > 0
+    keys = ("psnr_model", "psnr_copy_last", "psnr_model_changed", "psnr_copy_last_changed", "changed_fraction", "clips")
+    assert res["common_clips"] == {"run": micro_run, **{k: res[k] for k in keys}}  # the same clips: the same numbers
     assert json.load(open(os.path.join(micro_run, "fidelity.json"))) == json.loads(json.dumps(res))
     for policy in ("sft", "rl"):
         assert 0 <= res[policy]["true_success"] <= 1 and set(res[policy]["reward"]) == {"traj", "goal", "combined"}
