@@ -264,16 +264,16 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
         wm.config.sample_steps = sample_steps
     play_val = train.split(ur5.load_episodes(os.path.join(run, "play.npz")))[1]
     res = psnr_table(wm, rollout.Chunks(play_val, cfg.wam_config(), wm.config))
+    db = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731  (None: no pixel changed)
+    print(f"world model PSNR on {res['clips']} held-out play clips {db(res['psnr_model'])} dB vs copy-last-frame "
+          f"{db(res['psnr_copy_last'])} dB; on the {res['changed_fraction']:.1%} of pixels that change "
+          f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB", flush=True)
     if clips_from:
         other = train.split(ur5.load_episodes(os.path.join(clips_from, "play.npz")))[1]
         res["common_clips"] = {"run": clips_from, **psnr_table(wm, rollout.Chunks(other, cfg.wam_config(), wm.config))}
         c = res["common_clips"]
         print(f"world model PSNR on the {c['clips']} held-out play clips of {clips_from}: on the changing pixels "
               f"{c['psnr_model_changed']:.2f} vs copy-last-frame {c['psnr_copy_last_changed']:.2f} dB", flush=True)
-    db = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731  (None: no pixel changed)
-    print(f"world model PSNR on {res['clips']} held-out play clips {db(res['psnr_model'])} dB vs copy-last-frame "
-          f"{db(res['psnr_copy_last'])} dB; on the {res['changed_fraction']:.1%} of pixels that change "
-          f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB", flush=True)
     clf, _ = classifier(run)
     resets = held_out_resets(cfg.task, groups, cfg.eval_first_seed + 900_000, cfg.image_size, cfg.views)
     for policy, path in (("sft", os.path.join(run, "sft.pt")), ("rl", rl_policy or os.path.join(run, "rl.pt"))):
