@@ -249,7 +249,7 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
 
 
 def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int | None = None,
-             rl_policy: str | None = None, clips_from: str | None = None) -> dict:
+             rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None) -> dict:
     """How far a run's world model tracks the simulator (``fidelity.json``): PSNR on the clips of
     the held-out play episodes against copying the last frame, and on rollouts of the run's SFT
     policy and of an RL policy (``rl_policy``, default the run's ``rl.pt``) from held-out states
@@ -258,8 +258,13 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     (``bootstrap_ci``) and the per-rollout data behind it, plus the wall time it took to train.
     ``sample_steps`` overrides a generative model's UniPC steps. ``clips_from`` (a run of the same
     task, image size and cameras) adds the PSNR on that run's held-out play clips as well, so that
-    models trained on different play data can be compared on the same clips."""
+    models trained on different play data can be compared on the same clips. ``critic`` (a run
+    whose world model has W's frames and history, e.g. another ``--wm-seed``) adds, per rollout
+    and chunk, its ``reward.disagreement`` with W (as ``--critic`` gives RL), whether that flags the
+    rollouts where the classifier on W's prediction is wrong, and how the RL reward ranks the
+    truth with and without ``lam_unc`` x disagreement."""
     cfg, wm, _ = load_run(run)
+    critics = (load_run(critic)[1],) if critic else ()
     if sample_steps:
         wm.config.sample_steps = sample_steps
     play_val = train.split(ur5.load_episodes(os.path.join(run, "play.npz")))[1]
@@ -275,11 +280,12 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
         print(f"world model PSNR on the {c['clips']} held-out play clips of {clips_from}: on the changing pixels "
               f"{c['psnr_model_changed']:.2f} vs copy-last-frame {c['psnr_copy_last_changed']:.2f} dB", flush=True)
     clf, _ = classifier(run)
+    ci = lambda v: f"[{v[0]:.2f}, {v[1]:.2f}]"  # noqa: E731
     resets = held_out_resets(cfg.task, groups, cfg.eval_first_seed + 900_000, cfg.image_size, cfg.views)
     for policy, path in (("sft", os.path.join(run, "sft.pt")), ("rl", rl_policy or os.path.join(run, "rl.pt"))):
         wam = train.load_model(path, WorldActionModel, cfg.device).eval()
         roll = rollout.cross_model_rollout(wam, wm, resets, group_size, cfg.chunks, generator=torch.Generator().manual_seed(3),
-                                           num_steps=cfg.unipc_steps, shift=cfg.shift)
+                                           num_steps=cfg.unipc_steps, shift=cfg.shift, critics=critics)
         truth = sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size)
         prob = model_success(clf, roll, resets).numpy()
         terms = rank_terms(roll, truth, cfg)
@@ -289,12 +295,26 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
                            "classifier_success": float((prob > 0.5).mean()), "true_success": float(truth.mean()),
                            "classifier_prob": prob.tolist(), "truth": truth.tolist(), "reward": terms,
                            "auroc_reward_ci95": bootstrap_ci(lambda s, y: _within_groups(s, y)[0], combined, truth)}
-        ci = lambda v: f"[{v[0]:.2f}, {v[1]:.2f}]"  # noqa: E731
         print(f"   {policy}: classifier on predicted final frames vs truth AUROC {r['auroc_classifier_vs_truth']:.3f} "
               f"{ci(r['auroc_classifier_ci95'])} (classifier success {r['classifier_success']:.2f}, true "
               f"{r['true_success']:.2f}, {int(truth.sum())} successes); combined reward vs truth AUROC within groups "
               f"{terms['combined']['auroc_within_groups']:.3f} {ci(r['auroc_reward_ci95'])} "
               f"({terms['combined']['groups_with_both']} groups with both outcomes)", flush=True)
+        if critics:
+            d, wrong = roll.disagreement.mean(-1).cpu().numpy(), (prob > 0.5) != truth
+            rl_reward = reward.combined_reward(roll.r_traj, roll.r_goal, *cfg.lambdas)
+            ret = {lam: reward.suffix_returns(rl_reward - lam * roll.disagreement, cfg.gamma)[..., 0].cpu().numpy()
+                   for lam in (0.0, cfg.lam_unc)}
+            r["critic"] = {"run": critic, "disagreement": roll.disagreement.tolist(), "mean": float(d.mean()),
+                           "auroc_vs_classifier_error": auroc(d, wrong),
+                           "auroc_vs_classifier_error_ci95": bootstrap_ci(auroc, d, wrong), "lam_unc": cfg.lam_unc,
+                           "auroc_rl_reward": _within_groups(ret[0.0], truth)[0],
+                           "auroc_rl_reward_penalised": _within_groups(ret[cfg.lam_unc], truth)[0]}
+            c = r["critic"]
+            print(f"   {policy}: disagreement with {critic}'s world model {c['mean']:.1f} per frame; AUROC for the "
+                  f"classifier's errors {c['auroc_vs_classifier_error']:.3f} {ci(c['auroc_vs_classifier_error_ci95'])}; "
+                  f"--reward {cfg.reward} vs truth within groups {c['auroc_rl_reward']:.3f}, less {cfg.lam_unc:g} x "
+                  f"disagreement {c['auroc_rl_reward_penalised']:.3f}", flush=True)
     res["train_s"] = sum(r["seconds"] for r in read_metrics(os.path.join(run, "metrics.jsonl"), "wall")
                          if r["name"] == "world model")
     res["sample_steps"] = wm.config.sample_steps if wm.config.generative else 0
@@ -303,13 +323,13 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
 
 
 def world_models(runs: list, out: str | None, groups: int = 16, group_size: int = 16, sample_steps=None,
-                 rl_policy: str | None = None, clips_from: str | None = None) -> dict:
+                 rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None) -> dict:
     """``fidelity`` of several runs' world models in one JSON; the top-level keys are those of the
     run whose world-model settings are train.py's defaults (the model a plain run trains)."""
     default = {k: v for k, v in train.stage_key(train.Config(), "world_model").items() if k.startswith(("wm_", "policy"))}
     models, top = {}, {}
     for run in runs:
-        r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy, clips_from)
+        r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy, clips_from, critic)
         if all(run_settings(run)[k] == v for k, v in default.items()):
             top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
                    "copy_psnr_changing_db": r["psnr_copy_last_changed"],
@@ -1014,9 +1034,11 @@ def main(argv=None):
                        "rl.pt), e.g. one trained with the simulator as world model, the same for every world model")
         p.add_argument("--clips-from", default=None, help="also the PSNR on this run's held-out play clips (same "
                        "task, image size and cameras), to compare models trained on different play data")
+        p.add_argument("--critic", default=None, help="a run with a second world model (e.g. another --wm-seed): "
+                       "per rollout its disagreement with each run's, and how well that flags the classifier's errors")
         p.add_argument("--out", default=None, help="one JSON of all the runs (e.g. results/world_model_laptop.json)")
         a = p.parse_args(rest)
-        for run in a.runs + ([a.clips_from] if a.clips_from else []):
+        for run in a.runs + [r for r in (a.clips_from, a.critic) if r]:
             if not os.path.isfile(os.path.join(run, "summary.json")):
                 p.error(f"--runs/--clips-from: {run!r} is not a finished run directory (no summary.json)")
         if a.clips_from:
@@ -1025,7 +1047,7 @@ def main(argv=None):
             for run in a.runs:
                 if {k: run_settings(run)[k] for k in keys} != theirs:
                     p.error(f"--clips-from: {a.clips_from!r} was made with {theirs}, {run!r} is not")
-        return world_models(a.runs, a.out, a.groups, a.group_size, a.sample_steps, a.rl_policy, a.clips_from)
+        return world_models(a.runs, a.out, a.groups, a.group_size, a.sample_steps, a.rl_policy, a.clips_from, a.critic)
     p = argparse.ArgumentParser(prog=f"experiments.py {cmd}", description=COMMANDS[cmd])
     p.add_argument("--run", required=cmd != "bench", default=None, help="a finished run directory of 'python train.py'"
                    + (" (default: untrained models, no sampler row)" if cmd == "bench" else ""))

@@ -127,6 +127,17 @@ def combined_reward(r_traj: torch.Tensor, r_goal: torch.Tensor, lam_traj: float,
     return r
 
 
+def disagreement(video_w: torch.Tensor, others: list) -> torch.Tensor:
+    """Not in the paper: how far other world models' consequences of the same actions, from the
+    same history, lie from W's, the mean over them of D per frame, ``[...]`` for clips
+    ``[..., T, V, C, H, W]``. Where models trained alike part, at least one is wrong, so
+    subtracting it from the reward keeps the policy where the model can be trusted."""
+    video_w = _as_float(video_w, "video_w", 5)
+    if not others:
+        raise ValueError("disagreement needs at least one other world model's clip")
+    return torch.stack([pixel_mse(video_w, _as_float(o, "other", 5)).mean(-1) for o in others]).mean(0)
+
+
 def suffix_returns(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
     """`eq:suffix-return`: R_k = sum_{j >= k} gamma^(j - k) r_j along the last (chunk) dim, ``[B, G, N]``."""
     rewards = _as_rewards(rewards, "rewards")

@@ -91,7 +91,8 @@ class Rollout:
     ``z.reshape(-1, D_z)``), ``probe_tau [B*G*N, Q]`` and ``probe_eps [B*G*N, Q, D_z]`` the fixed
     FPO probes (Alg. 1 line 8), ``actions`` physical, ``observations`` the WAM's input images
     uint8 ``[B, G, N, V, H, W, 3]``, ``video_c`` / ``video_w`` the imagined and consequence clips
-    (uint8, ``[B, G, N, T, V, 3, H, W]``), rewards ``[B, G, N]`` (``r_goal`` ``[B, G]``, final chunk).
+    (uint8, ``[B, G, N, T, V, 3, H, W]``), rewards ``[B, G, N]`` (``r_goal`` ``[B, G]``, final chunk;
+    ``disagreement [B, G, N]`` with critics, already subtracted in ``rewards``).
     """
 
     z: torch.Tensor
@@ -106,6 +107,7 @@ class Rollout:
     r_goal: torch.Tensor
     rewards: torch.Tensor
     sim_success: torch.Tensor | None = None
+    disagreement: torch.Tensor | None = None
 
 
 def resample_poses(knots, src_hz: float, dst_hz: float, num: int) -> np.ndarray:
@@ -332,16 +334,25 @@ def consequence_start(wam, world_model) -> int:
 @torch.no_grad()
 def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: int, *, generator=None,
                         num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT, num_probes: int = 4,
-                        lam_traj: float = 1.0, lam_goal: float = 1.0, part: range | None = None) -> Rollout:
+                        lam_traj: float = 1.0, lam_goal: float = 1.0, part: range | None = None,
+                        critics: tuple = (), lam_unc: float = 0.0) -> Rollout:
     """Alg. 1 lines 2-10 for B = len(resets) groups of G = ``group_size`` members sharing each reset
     (`eq:shared-reset`), N = ``num_chunks`` chunks: sample (V^C, a, z) with UniPC, predict
     V^W = W(o, T_a(a)), reward, and continue from o' = Ext_obs(V^W) (`eq:model-transition`).
 
     ``part``: the groups to roll out (default all; a process of parallel.py rolls out its block).
     The noise of all B * G members is drawn in the same order either way and each part keeps its
-    rows, so a group's rollout does not depend on how the groups are split."""
+    rows, so a group's rollout does not depend on how the groups are split.
+
+    ``critics``: other (deterministic) world models with W's frames and history; each chunk's
+    reward loses ``lam_unc`` times their ``reward.disagreement`` with V^W, predicted from W's
+    history (``disagreement [B, G, N]`` in the result). Not in the paper."""
     if not resets or group_size < 1 or num_chunks < 1:
         raise ValueError("need at least one reset, group_size >= 1 and num_chunks >= 1")
+    layout = lambda m: (m.frame_times(), m.config.history_frames, m.config.history_poses, m.config.pose_hz)  # noqa: E731
+    if critics and (isinstance(world_model, SimulatorWorldModel) or any(
+            c.config.generative or layout(c) != layout(world_model) for c in critics)):
+        raise ValueError("critics must be regression world models with the learned W's frame times and history")
     part = range(len(resets)) if part is None else part
     G, N, M_all = group_size, num_chunks, len(resets) * group_size
     resets, rows = [resets[b] for b in part], slice(part.start * G, part.stop * G)
@@ -352,13 +363,16 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     goal = world_model.resize(as_video(np.stack([r.goal for r in resets]))[:, 0]).repeat_interleave(G, 0)
     history = start_history(world_model, resets, G, wam.config.control_hz, generator, (rows, M_all))
     obs = ext_obs(history.frames)  # the model world runs at the world model's resolution from the start
-    out = {k: [] for k in ("z", "latent", "words", "actions", "obs", "video_c", "video_w", "r_traj")}
+    out = {k: [] for k in ("z", "latent", "words", "actions", "obs", "video_c", "video_w", "r_traj", "unc")}
     for _ in range(N):
         cond = wam.condition(obs, instructions)
         z = wam.sample_latent(cond, num_steps=num_steps, shift=shift, noise=draw(generator, rows, M_all, wam.dim))
         video_c, actions = wam.decode(z)
         video_w, future_poses = history.predict(actions)
         out["r_traj"].append(reward.trajectory_reward(video_c[:, 1:], video_w[:, start:], wam.config.future_frames))
+        if critics:
+            out["unc"].append(reward.disagreement(video_w, [c.predict(history.frames, history.poses, future_poses)
+                                                            for c in critics]))
         for k, v in (("z", z), ("latent", cond.latent), ("words", cond.words), ("actions", actions), ("obs", obs),
                      ("video_c", video_c.round().to(torch.uint8)), ("video_w", video_w.round().to(torch.uint8))):
             out[k].append(v)
@@ -367,6 +381,8 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     r_traj = torch.stack(out["r_traj"], 1).reshape(B, G, N)
     r_goal = reward.goal_reward(video_w[:, -1], goal).reshape(B, G)
     rewards = reward.combined_reward(r_traj, r_goal, lam_traj, lam_goal)
+    unc = torch.stack(out["unc"], 1).reshape(B, G, N) if critics else None
+    rewards = rewards if unc is None else rewards - lam_unc * unc
 
     def grid(key):  # per-chunk lists of [M, ...] -> [B, G, N, ...]
         return torch.stack(out[key], 1).reshape(B, G, N, *out[key][0].shape[1:])
@@ -379,4 +395,5 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     return Rollout(z=z, cond=cond, probe_tau=probe_tau.to(z.device), probe_eps=probe_eps.to(z.device),
                    actions=grid("actions"), observations=observations, video_c=grid("video_c"),
                    video_w=grid("video_w"), r_traj=r_traj, r_goal=r_goal, rewards=rewards,
-                   sim_success=history.success.reshape(B, G) if isinstance(history, SimulatorHistory) else None)
+                   sim_success=history.success.reshape(B, G) if isinstance(history, SimulatorHistory) else None,
+                   disagreement=unc)

@@ -128,6 +128,9 @@ class Config:
     max_log_ratio: float = _f(5.0, "straight-through clamp of the FPO log-ratio", POSITIVE)
     world_model: str = _f("learned", "the world model of RL: learned (the paper's), or sim: the simulator itself as "
                           "a perfect world model (an oracle)", one_of("learned", "sim"))
+    critic: str = _f("", "a second world_model.pt (e.g. another --wm-seed's): each chunk's reward loses lam_unc x "
+                     "its disagreement with W's consequence (not in the paper)")
+    lam_unc: float = _f(1.0, "weight of the critic's disagreement (pixel MSE per frame, the reward's unit)", NON_NEGATIVE)
     reward: str = _f("goal", "reward: goal (the goal term alone), traj or combined (the paper's, which even with the "
                      "simulator as world model is won by not moving: docs/results.md)", one_of("traj", "goal", "combined"))
     lam_traj: float = _f(1.0, "lambda_traj of the combined reward", NON_NEGATIVE)
@@ -156,6 +159,8 @@ class Config:
             _bad(f"lam_{'goal' if cfg.reward == 'goal' else 'traj'}", 0.0, f"> 0 for --reward {cfg.reward}")
         if cfg.goal_image == "model" and cfg.world_model == "sim":
             _bad("goal_image", "model", "frame with --world-model sim (no learned model to imagine the goal)")
+        if cfg.critic and (cfg.world_model == "sim" or not os.path.isfile(cfg.critic)):
+            _bad("critic", cfg.critic, "an existing world_model.pt, and only with a learned world model")
         cfg.device = str(parallel.device(cfg.device) or _bad(
             "device", cfg.device, "auto, cpu, or cuda / cuda:N where torch sees that CUDA device"))
         try:  # the models' own checks (patch, heads), before any work
@@ -413,7 +418,7 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
 
 
 def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reuse_trunk: bool = True,
-                 on_rollout=None):
+                 on_rollout=None, critics: tuple = ()):
     """One pass of Alg. 1; everything random is seeded by (seed, iteration), so a resumed run
     repeats the uninterrupted one. ``on_rollout(roll, resets)`` may add metrics (the experiments'
     model-space success). Returns (metrics, rollout). With several processes (parallel.py) each
@@ -424,8 +429,8 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     t0 = time.time()
     roll = rollout.cross_model_rollout(wam, world_model, chosen, cfg.group_size, cfg.chunks, generator=g,
                                        num_steps=cfg.unipc_steps, shift=cfg.shift, num_probes=cfg.probes,
-                                       lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1],
-                                       part=(part := parallel.share(cfg.groups)))
+                                       lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1], critics=critics,
+                                       lam_unc=cfg.lam_unc, part=(part := parallel.share(cfg.groups)))
     t1 = time.time()
     adv = reward.group_advantages(reward.suffix_returns(roll.rewards, cfg.gamma))
     stats = fpo_update(wam, roll, adv.reshape(-1), opt, epochs=cfg.epochs, minibatch=cfg.minibatch,
@@ -434,7 +439,8 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     t2 = time.time()
     acts, adv = parallel.cat(roll.actions), parallel.cat(adv)
     extra = {"motion": (acts[..., 1:, :6] - acts[..., :-1, :6]).abs().sum(-1).mean().item()}
-    extra.update({} if roll.sim_success is None else {"sim_success": parallel.cat(roll.sim_success).float().mean().item()})
+    extra.update({k: parallel.cat(getattr(roll, k)).float().mean().item() for k in ("sim_success", "disagreement")
+                  if getattr(roll, k) is not None})
     extra.update({} if on_rollout is None else on_rollout(roll, chosen[part.start: part.stop]))
     return {"iteration": it + 1, "r_traj": parallel.cat(roll.r_traj).mean().item(),
             "r_goal": parallel.cat(roll.r_goal).mean().item(), "reward": parallel.cat(roll.rewards).mean().item(),
@@ -446,6 +452,7 @@ def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log:
     """Alg. 1 for ``cfg.iterations`` iterations; an atomic checkpoint after each, ``resume``
     continues from it if it was made with the same settings. ``on_rollout``: see ``rl_iteration``."""
     wam.freeze_video()
+    critics = (load_model(cfg.critic, ActionConditionedWorldModel, cfg.device).freeze(),) if cfg.critic else ()
     opt = torch.optim.AdamW(wam.action_parameters(), lr=cfg.rl_lr, weight_decay=0.0)
     path, first = os.path.join(cfg.out, "rl.pt"), 0
     if resume and reusable(cfg, "rl"):
@@ -457,9 +464,9 @@ def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log:
     record_stage(cfg, "rl")
     start = time.time()
     for it in range(first, cfg.iterations):
-        row, _ = rl_iteration(cfg, wam, world_model, resets, opt, it, on_rollout=on_rollout)
+        row, _ = rl_iteration(cfg, wam, world_model, resets, opt, it, on_rollout=on_rollout, critics=critics)
         log("rl", **row)
-        extra = "".join(f"  {k.replace('_', ' ')} {row[k]:.2f}" for k in ("sim_success", "model_success") if k in row)
+        extra = "".join(f"  {k.replace('_', ' ')} {row[k]:.2f}" for k in ("sim_success", "model_success", "disagreement") if k in row)
         print(f"[rl] iter {it + 1:3d}/{cfg.iterations}  reward {row['reward']:9.1f} (traj {row['r_traj']:8.1f}, goal "
               f"{row['r_goal']:8.1f})  ratio [{row['ratio_min']:.3f}, {row['ratio_max']:.3f}]  clip {row['clip_frac']:.3f}"
               f"  kl {row['approx_kl']:.2e}  rollout {row['rollout_s']:.1f}s update {row['update_s']:.1f}s{extra}  "
@@ -553,7 +560,7 @@ STAGES = {
                                        "wm_depth", "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "resets", "goal_image", "groups", "group_size", "chunks", "gamma", "probes",
                      "clip_eps", "epochs", "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio", "reward", "lam_traj",
-                     "lam_goal", "unipc_steps", "shift"), ("sft", "world_model")),
+                     "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"), ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file
 RUN_FILES = ("config.json", MANIFEST, "metrics.jsonl", "summary.json") + tuple(f for f, _, _ in STAGES.values())
@@ -600,15 +607,11 @@ def record_stage(cfg: Config, stage: str) -> None:
     write_json(os.path.join(cfg.out, MANIFEST), {**_manifest(cfg.out), stage: stage_key(cfg, stage)})
 
 
-def _run_files(out: str) -> list:
-    mine = lambda f: f in RUN_FILES or (f.startswith("sft_step") and f.endswith(".pt"))  # noqa: E731
-    return sorted(filter(mine, os.listdir(out))) if os.path.isdir(out) else []
-
-
 def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -> None:
     """The run directory: a fresh run refuses one holding a run unless ``overwrite``; ``init_from`` links
     in another run's stage files of this run's settings (rl.pt if <= --iterations, else RL replays)."""
-    existing = _run_files(cfg.out)
+    existing = sorted(f for f in (os.listdir(cfg.out) if os.path.isdir(cfg.out) else ())
+                      if f in RUN_FILES or (f.startswith("sft_step") and f.endswith(".pt")))
     parallel.barrier()  # every process has looked before rank 0 changes anything
     if existing and not resume:
         if not overwrite:
@@ -623,17 +626,13 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
         if made.get(stage) == stage_key(cfg, stage) and os.path.exists(src) and not os.path.exists(os.path.join(
                 cfg.out, name)) and (stage != "rl" or read_checkpoint(src, WorldActionModel)["iteration"] <= cfg.iterations):
             for f in [name] + [f for f in os.listdir(init_from) if stage == "sft" and f.startswith("sft_step")]:
-                _link(os.path.join(init_from, f), os.path.join(cfg.out, f))
+                try:
+                    os.link(os.path.join(init_from, f), os.path.join(cfg.out, f))  # writers replace files atomically,
+                except OSError:  # so the source is never changed
+                    shutil.copy2(os.path.join(init_from, f), os.path.join(cfg.out, f))
             record_stage(cfg, stage)
             print(f"   {name} from {init_from}", flush=True)
     parallel.barrier()
-
-
-def _link(src: str, dst: str) -> None:
-    try:
-        os.link(src, dst)  # every writer replaces files atomically, so the source is never changed
-    except OSError:
-        shutil.copy2(src, dst)
 
 
 def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: str | None = None) -> dict:
@@ -677,7 +676,13 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
                 ur5.save_episodes(path, eps)
             return eps
 
-        return stage(name, key, make, lambda: _loaded(path))
+        def load():
+            try:
+                return ur5.load_episodes(path)
+            except ValueError as err:
+                raise RunError(f"{err}. Delete {path} and rerun with --resume to record it again.") from None
+
+        return stage(name, key, make, load)
 
     demos = episodes("demonstrations", "demos", "expert", cfg.demos, DEMO_SEED)
     play = [] if cfg.world_model == "sim" else episodes("play data", "play", "play", cfg.play_episodes, PLAY_SEED)
@@ -718,13 +723,6 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
     print(table(results))
     print(f"wall time {wall['total']:.1f}s  ({', '.join(f'{k} {v:.1f}s' for k, v in wall.items() if k != 'total')})")
     return summary
-
-
-def _loaded(path: str) -> list:
-    try:
-        return ur5.load_episodes(path)
-    except ValueError as err:
-        raise RunError(f"{err}. Delete {path} and rerun with --resume to record it again.") from None
 
 
 # ------------------------------------------------------------------------------------ the CLI

@@ -61,7 +61,7 @@ def test_q3_and_q4_write_their_files(micro_run):
 
 def test_fidelity_and_gap_pictures(micro_run, tmp_path):
     res = experiments.world_models([micro_run], str(tmp_path / "wm.json"), groups=2, group_size=2,
-                                   clips_from=micro_run)["models"][micro_run]
+                                   clips_from=micro_run, critic=micro_run)["models"][micro_run]
     assert res["clips"] > 0 and res["psnr_model"] > 0 and res["train_s"] > 0
     keys = ("psnr_model", "psnr_copy_last", "psnr_model_changed", "psnr_copy_last_changed", "changed_fraction", "clips")
     assert res["common_clips"] == {"run": micro_run, **{k: res[k] for k in keys}}  # the same clips: the same numbers
@@ -70,6 +70,8 @@ def test_fidelity_and_gap_pictures(micro_run, tmp_path):
         assert 0 <= res[policy]["true_success"] <= 1 and set(res[policy]["reward"]) == {"traj", "goal", "combined"}
         assert np.shape(res[policy]["classifier_prob"]) == np.shape(res[policy]["truth"]) == (2, 2)
         assert len(res[policy]["auroc_classifier_ci95"]) == len(res[policy]["auroc_reward_ci95"]) == 2
+        assert np.array(res[policy]["critic"]["disagreement"]).shape == (2, 2, MICRO.chunks)
+        assert res[policy]["critic"]["mean"] == 0.0  # a world model agrees with itself on the same actions
     paths = experiments.gap(micro_run, "rl.pt", episodes=1)
     assert paths and all(os.path.getsize(p) > 0 and os.path.basename(p).startswith("rl_ep0_chunk") for p in paths)
 

@@ -84,6 +84,20 @@ def test_combined_reward_goal_at_final_chunk_only():
     assert r_traj.tolist() == [[[-1.0, -2.0, -3.0]]]  # input untouched
 
 
+def test_disagreement_by_hand():
+    w = torch.zeros(2, 3, 1, 3, 2, 2)
+    other = torch.full_like(w, 2.0)
+    other[1, 0] = 0.0  # member 1 agrees on its first frame: (0 + 4 + 4) / 3
+    assert torch.allclose(reward.disagreement(w, [other]), torch.tensor([4.0, 8.0 / 3]))
+    assert torch.allclose(reward.disagreement(w, [torch.full_like(w, 2.0), torch.full_like(w, 4.0)]),
+                          torch.tensor([10.0, 10.0]))  # the mean over the other models
+    assert torch.equal(reward.disagreement(w.to(torch.uint8), [w.to(torch.uint8)]), torch.zeros(2))
+    with pytest.raises(ValueError, match="at least one"):
+        reward.disagreement(w, [])
+    with pytest.raises(ValueError, match="same shape"):
+        reward.disagreement(w, [w[:, :2]])
+
+
 def test_suffix_returns_by_hand():
     r = torch.tensor([[[1.0, 2.0, 3.0]], [[0.0, 0.0, -4.0]]])
     R = reward.suffix_returns(r, 0.5)

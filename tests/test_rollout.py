@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+import reward
 import rollout
 import ur5
 from test_train import fake_episode
@@ -123,6 +124,26 @@ def test_a_split_of_the_groups_rolls_out_what_the_whole_batch_does(generative):
         assert torch.allclose(getattr(whole, key).float(), torch.cat([getattr(p, key) for p in parts]).float(),
                               atol=1e-3), key
     assert not torch.equal(parts[0].z, parts[1].z[:1])  # the parts' noise is their own rows, not a fresh draw
+
+
+def test_critics_disagreement_is_subtracted_from_the_reward():
+    wam, wm = models()
+    other = models(seed=1)[1]
+    def roll(**kw):
+        return rollout.cross_model_rollout(wam, wm, resets(), 3, 2, generator=torch.Generator().manual_seed(0),
+                                           num_steps=2, **kw)
+    base, same, pen = roll(), roll(critics=(wm,), lam_unc=2.0), roll(critics=(other,), lam_unc=0.5)
+    assert base.disagreement is None and torch.equal(same.disagreement, torch.zeros(2, 3, 2))
+    assert torch.equal(same.rewards, base.rewards)  # a model agrees with itself
+    assert torch.equal(pen.z, base.z) and torch.equal(pen.video_w, base.video_w)  # critics score, never steer
+    assert (pen.disagreement > 0).all() and torch.allclose(pen.rewards, base.rewards - 0.5 * pen.disagreement)
+    # chunk 0: the critic's prediction of the same actions from the same (reset) history
+    first, _ = rollout.start_history(other, resets(), 3, wam.config.control_hz).predict(pen.actions[:, :, 0].flatten(0, 1))
+    expect = reward.disagreement(base.video_w[:, :, 0].flatten(0, 1), [first.round()]).reshape(2, 3)
+    assert torch.allclose(pen.disagreement[..., 0], expect, rtol=0.02)
+    flow = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=True)).freeze()
+    with pytest.raises(ValueError, match="critics must be regression world models"):
+        roll(critics=(flow,))
 
 
 def test_next_observation_comes_from_the_world_model_never_the_imagination():

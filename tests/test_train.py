@@ -1,3 +1,4 @@
+import copy
 import json
 import os
 import shutil
@@ -107,6 +108,26 @@ def test_reused_trunk_gives_the_same_update(tmp_path):
     (a, pa), (b, pb) = results
     assert a["objective"] == pytest.approx(b["objective"], rel=1e-5)
     assert all(torch.allclose(x, y, atol=1e-6) for x, y in zip(pa, pb))
+
+
+def test_a_critic_of_itself_leaves_the_update_unchanged(tmp_path):
+    cfg = MICRO.resolved()
+    results = []
+    for critics in ((), "self", "other"):
+        wam, wm = micro_models(cfg)
+        wam.freeze_video()
+        opt = torch.optim.AdamW(wam.action_parameters(), lr=1e-3)
+        other = copy.deepcopy(wm)
+        with torch.no_grad():
+            for p in other.parameters():
+                p.add_(0.01)
+        crit = {(): (), "self": (wm,), "other": (other,)}[critics]
+        row, roll = train.rl_iteration(cfg, wam, wm, micro_resets(), opt, 0, critics=crit)
+        results.append((row, roll, [p.detach().clone() for p in wam.action_parameters()]))
+    (a, ra, pa), (b, rb, pb), (c, rc, pc) = results
+    assert "disagreement" not in a and b["disagreement"] == 0.0 and c["disagreement"] > 0
+    assert torch.equal(ra.rewards, rb.rewards) and all(torch.equal(x, y) for x, y in zip(pa, pb))
+    assert torch.allclose(rc.rewards, ra.rewards - cfg.lam_unc * rc.disagreement)
 
 
 def test_micro_pipeline_writes_its_files(tmp_path, capsys):
@@ -300,7 +321,8 @@ BAD_FLAGS = [("--iterations", "-1"), ("--groups", "0"), ("--sft-steps", "0"), ("
              ("--group-size", "1"), ("--chunks", "0"), ("--probes", "0"), ("--unipc-steps", "0"), ("--epochs", "0"),
              ("--minibatch", "0"), ("--eval-episodes", "0"), ("--clip-eps", "1.0"), ("--gamma", "1.5"),
              ("--rl-lr", "nan"), ("--demos", "3"), ("--cameras", "front,top"), ("--device", "tpu"),
-             ("--reward", "both"), ("--lam-goal", "-1"), ("--wam-width", "30")]
+             ("--reward", "both"), ("--lam-goal", "-1"), ("--wam-width", "30"), ("--critic", "/nonexistent.pt"),
+             ("--lam-unc", "-1")]
 
 
 @pytest.mark.parametrize("flag,value", BAD_FLAGS)
