@@ -267,16 +267,17 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     critics = (load_run(critic)[1],) if critic else ()
     if sample_steps:
         wm.config.sample_steps = sample_steps
-    play_val = train.split(ur5.load_episodes(os.path.join(run, "play.npz")))[1]
-    res = psnr_table(wm, rollout.Chunks(play_val, cfg.wam_config(), wm.config))
+    def held_out_psnr(source):  # the clips of the held-out play episodes of run ``source``
+        play_val = train.split(ur5.load_episodes(os.path.join(source, "play.npz")))[1]
+        return psnr_table(wm, rollout.Chunks(play_val, cfg.wam_config(), wm.config))
+
+    res = held_out_psnr(run)
     db = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731  (None: no pixel changed)
     print(f"world model PSNR on {res['clips']} held-out play clips {db(res['psnr_model'])} dB vs copy-last-frame "
           f"{db(res['psnr_copy_last'])} dB; on the {res['changed_fraction']:.1%} of pixels that change "
           f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB", flush=True)
     if clips_from:
-        other = train.split(ur5.load_episodes(os.path.join(clips_from, "play.npz")))[1]
-        res["common_clips"] = {"run": clips_from, **psnr_table(wm, rollout.Chunks(other, cfg.wam_config(), wm.config))}
-        c = res["common_clips"]
+        c = res["common_clips"] = {"run": clips_from, **held_out_psnr(clips_from)}
         print(f"world model PSNR on the {c['clips']} held-out play clips of {clips_from}: on the changing pixels "
               f"{c['psnr_model_changed']:.2f} vs copy-last-frame {c['psnr_copy_last_changed']:.2f} dB", flush=True)
     clf, _ = classifier(run)
@@ -1040,7 +1041,7 @@ def main(argv=None):
         a = p.parse_args(rest)
         for run in a.runs + [r for r in (a.clips_from, a.critic) if r]:
             if not os.path.isfile(os.path.join(run, "summary.json")):
-                p.error(f"--runs/--clips-from: {run!r} is not a finished run directory (no summary.json)")
+                p.error(f"--runs/--clips-from/--critic: {run!r} is not a finished run directory (no summary.json)")
         if a.clips_from:
             keys = ("task", "image_size", "cameras")
             theirs = {k: run_settings(a.clips_from)[k] for k in keys}
