@@ -82,8 +82,7 @@ class Config:
     cameras: str = _f("front", "camera views the models see, comma-separated", (
         lambda v: bool(_views(v)) and all(c in ur5.CAMERAS for c in _views(v)), f"names from {', '.join(ur5.CAMERAS)}"))
     # the world-action model and SFT
-    latent_size: int = _f(32, "WAM video latent resolution (normalised pixels); also the world model's frames",
-                          AT_LEAST_1)
+    latent_size: int = _f(32, "WAM video latent (normalised pixels); also the world model's frame size", AT_LEAST_1)
     wam_width: int = _f(128, "WAM video trunk width", AT_LEAST_1)
     wam_depth: int = _f(4, "WAM video trunk blocks", AT_LEAST_1)
     head_width: int = _f(96, "WAM action head width", AT_LEAST_1)
@@ -159,14 +158,17 @@ class Config:
             _bad(f"lam_{'goal' if cfg.reward == 'goal' else 'traj'}", 0.0, f"> 0 for --reward {cfg.reward}")
         if cfg.goal_image == "model" and cfg.world_model == "sim":
             _bad("goal_image", "model", "frame with --world-model sim (no learned model to imagine the goal)")
-        if cfg.critic and (cfg.world_model == "sim" or not os.path.isfile(cfg.critic)):
-            _bad("critic", cfg.critic, "an existing world_model.pt, and only with a learned world model")
         cfg.device = str(parallel.device(cfg.device) or _bad(
             "device", cfg.device, "auto, cpu, or cuda / cuda:N where torch sees that CUDA device"))
         try:  # the models' own checks (patch, heads), before any work
             cfg.wam_config(), cfg.wm_config()
         except ValueError as err:
             raise RunError(f"--latent-size, --wam-width, --head-width, --wm-patch or --wm-width: {err}") from None
+        if cfg.critic and (cfg.world_model == "sim" or not os.path.isfile(cfg.critic)):
+            _bad("critic", cfg.critic, "an existing world_model.pt, and only with a learned world model")
+        crit = cfg.critic and WMConfig(**read_checkpoint(cfg.critic, ActionConditionedWorldModel)["config"])
+        if crit and (crit.generative or crit.layout != cfg.wm_config().layout):  # refused now, not after SFT and W
+            _bad("critic", cfg.critic, "a regression world model with this run's image size, cameras, frames and history")
         cfg.demos, cfg.out = cfg.demos or ur5.DEMOS[cfg.task], cfg.out or os.path.join("runs", cfg.task)
         return cfg
 

@@ -85,6 +85,12 @@ class WMConfig:
     def future_poses(self) -> int:
         return int(self.frames * self.pose_hz / self.frame_hz)
 
+    @property
+    def layout(self) -> tuple:
+        """What a second model must share to predict the same frames from the same inputs (a critic)."""
+        return (self.image_size, self.cameras, self.frames, self.frame_hz, self.pose_hz, self.history_frames,
+                self.history_poses)
+
 
 def _rotvec_to_6d(rv: torch.Tensor) -> torch.Tensor:
     """Rotation vectors ``[..., 3]`` to the first two columns of their matrices ``[..., 6]``."""

@@ -130,6 +130,20 @@ def test_a_critic_of_itself_leaves_the_update_unchanged(tmp_path):
     assert torch.allclose(rc.rewards, ra.rewards - cfg.lam_unc * rc.disagreement)
 
 
+def test_a_critic_of_another_layout_is_refused_before_any_work(tmp_path):
+    cfg = MICRO.resolved()
+    for name, change in (("ok", {}), ("flow", {"generative": True}), ("cams", {"cameras": ("front", "wrist")}),
+                         ("frames", {"frames": 4})):
+        wm = ActionConditionedWorldModel(replace(cfg.wm_config(), **change))
+        train.save_model(str(tmp_path / name), wm)
+        critic = replace(MICRO, critic=str(tmp_path / name))
+        if name == "ok":
+            assert critic.resolved().critic == str(tmp_path / name)
+        else:
+            with pytest.raises(train.RunError, match="--critic must be a regression world model with this run's"):
+                critic.resolved()
+
+
 def test_micro_pipeline_writes_its_files(tmp_path, capsys):
     summary = train.main(["--task", "laptop"] + sum(
         ([f"--{f.name.replace('_', '-')}", str(getattr(MICRO, f.name))] for f in fields(train.Config)
