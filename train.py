@@ -571,7 +571,7 @@ RUN_FILES = ("config.json", MANIFEST, "metrics.jsonl", "summary.json") + tuple(f
 def stage_key(cfg: Config, stage: str) -> dict:
     """The values of every field that ``stage``'s result depends on, its upstream stages' included."""
     _, own, upstream = STAGES[stage]
-    key = {name: getattr(cfg, name) for name in own}
+    key = {name: getattr(cfg, name) for name in own if name != "lam_unc" or cfg.critic}  # no critic: moot
     for up in (u for u in upstream if u != "policy" or cfg.policy_episodes):  # no policy data: no SFT upstream
         key.update(stage_key(cfg, up))
     return dict(sorted(key.items()))

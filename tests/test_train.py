@@ -295,6 +295,14 @@ def test_init_from_shares_only_the_stages_that_match(finished, tmp_path):
     assert json.load(open(out / "stages.json"))["rl"]["rl_lr"] == 1e-2
 
 
+def test_the_critic_weight_is_part_of_the_rl_key_only_with_a_critic(finished, tmp_path):
+    key = lambda **kw: train.stage_key(replace(MICRO, **kw), "rl")  # noqa: E731
+    assert key(lam_unc=5.0) == key() and key(critic="c.pt", lam_unc=5.0) != key(critic="c.pt")
+    out = tmp_path / "lam"
+    train.run(replace(MICRO, out=str(out), lam_unc=5.0), init_from=str(finished))
+    assert os.stat(out / "rl.pt").st_ino == os.stat(finished / "rl.pt").st_ino
+
+
 def test_init_from_a_longer_rl_run_replays_its_first_iterations(finished, tmp_path):
     out = tmp_path / "short"
     train.run(replace(MICRO, out=str(out), iterations=1), init_from=str(finished))
