@@ -694,9 +694,10 @@ def reward_truth(run: str, groups: int = 16, group_size: int = 16, chunks: int |
 
 
 def gather(runs: list, out: str) -> dict:
-    """One table of finished runs (a settings sweep): the settings in which each run differs from the
-    first, its RL curve (reward, true success with the simulator as W, clip fraction, approx KL)
-    and the per-trial outcomes of its evaluations."""
+    """One table of finished runs (a settings sweep, or the seeds of one setting): the settings in
+    which each run differs from the first, its RL curve (reward, true success with the simulator as
+    W, critic disagreement, clip fraction, approx KL), the per-trial outcomes of its evaluations,
+    and each arm pooled over the runs (`pooled`)."""
     base, rows = None, []
     for run in runs:
         cfg = run_settings(run)
@@ -706,7 +707,8 @@ def gather(runs: list, out: str) -> dict:
         evals = json.load(open(os.path.join(run, "summary.json")))["eval"]
         rows.append({"run": run, "settings": {k: v for k, v in cfg.items() if v != base[k] and k != "out"},
                      "config": cfg, "curve": [{k: last[i].get(k) for k in ("iteration", "reward", "r_traj", "r_goal", "motion",
-                                                                            "sim_success", "clip_frac", "approx_kl")}
+                                                                            "sim_success", "disagreement", "clip_frac",
+                                                                            "approx_kl")}
                                               for i in sorted(last)],
                      "eval": {arm: {k: r[k] for k in ("first_seed", "outcomes", "control_steps")} for arm, r in evals.items()}})
         e = rows[-1]["eval"]
@@ -714,9 +716,12 @@ def gather(runs: list, out: str) -> dict:
         print(f"{run:40s} {json.dumps(rows[-1]['settings']):60s} sft {np.mean(e['sft']['outcomes']):6.1%}  rl "
               f"{np.mean(e['rl']['outcomes']):6.1%} (n={len(e['rl']['outcomes'])})" + (
                   f"  sim success {sims[0]:.2f} -> {sims[-1]:.2f}" if sims else ""), flush=True)
+    pool = {arm: pooled({r["run"]: r["eval"][arm] for r in rows}) for arm in ("sft", "rl")}
+    print("pooled  " + "  ".join(f"{arm} {p['success_rate']:.1%} [{p['ci95'][0]:.2f}, {p['ci95'][1]:.2f}] "
+                                 f"({p['successes']}/{p['episodes']})" for arm, p in pool.items()), flush=True)
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    train.write_json(out, {"runs": rows})
-    return {"runs": rows}
+    train.write_json(out, {"runs": rows, "pooled": pool})
+    return {"runs": rows, "pooled": pool}
 
 
 # ------------------------------------------------------------------------------------ figures (Pillow only)

@@ -171,6 +171,8 @@ def test_q2_writes_three_arms_per_trial(tmp_path):
     assert table["runs"][1]["settings"] == {"world_model": "sim"}
     assert table["runs"][1]["config"]["wm_patch"] == train.Config().wm_patch
     assert all(c["sim_success"] is not None for c in table["runs"][1]["curve"])
+    rl = [o for r in table["runs"] for o in r["eval"]["rl"]["outcomes"]]
+    assert table["pooled"]["rl"]["episodes"] == 4 and table["pooled"]["rl"]["successes"] == sum(rl)
 
 
 def test_the_truth_curve_replays_the_run(micro_run):
