@@ -50,14 +50,13 @@ class RunError(ValueError):
 AT_LEAST_1, AT_LEAST_0 = (lambda v: v >= 1, ">= 1"), (lambda v: v >= 0, ">= 0")
 POSITIVE = (lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
 NON_NEGATIVE = (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
-ANY = (lambda v: True, "")
 
 
 def one_of(*choices):
     return (lambda v: v in choices, f"one of {', '.join(choices)}")
 
 
-def _f(default, help, domain=ANY):
+def _f(default, help, domain=(lambda v: True, "")):
     return field(default=default, metadata={"help": help, "domain": domain})
 
 
@@ -107,8 +106,7 @@ class Config:
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
     # RL (Alg. 1): the paper's values, except where a help says why not (measured with the simulator as W)
-    iterations: int = _f(32, "RL iterations (rollout + update; 16 at lr 3e-5 stops short, docs/results.md)",
-                         AT_LEAST_1)
+    iterations: int = _f(32, "RL iterations (rollout + update; 16 at lr 3e-5 stop short, docs/results.md)", AT_LEAST_1)
     resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
                      "the expert's final frame as goal)", AT_LEAST_0)
     goal_image: str = _f("frame", "I_g*: the reset's final expert frame, or (learned world model) model: the world "
@@ -121,15 +119,14 @@ class Config:
     clip_eps: float = _f(0.2, "FPO clip epsilon", (lambda v: 0 < v < 1, "in (0, 1)"))
     epochs: int = _f(2, "E: passes over the stored chunks per iteration", AT_LEAST_1)
     minibatch: int = _f(64, "chunks per FPO minibatch", AT_LEAST_1)
-    rl_lr: float = _f(3e-5, "action-head learning rate (AdamW; at 1e-5 the policy hardly moves, docs/results.md)",
-                      POSITIVE)
+    rl_lr: float = _f(3e-5, "action-head learning rate (AdamW; at 1e-5 the policy hardly moves)", POSITIVE)
     max_grad_norm: float = _f(5.0, "gradient-norm clip", POSITIVE)
     max_log_ratio: float = _f(5.0, "straight-through clamp of the FPO log-ratio", POSITIVE)
     world_model: str = _f("learned", "the world model of RL: learned (the paper's), or sim: the simulator itself as "
                           "a perfect world model (an oracle)", one_of("learned", "sim"))
-    critic: str = _f("", "a second world_model.pt (e.g. another --wm-seed's): each chunk's reward loses lam_unc x "
-                     "its disagreement with W's consequence (not in the paper)")
-    lam_unc: float = _f(1.0, "weight of the critic's disagreement (pixel MSE per frame, the reward's unit)", NON_NEGATIVE)
+    critic: str = _f("", "other world_model.pt files, comma-separated (e.g. other --wm-seed's): each chunk's reward "
+                     "loses lam_unc x their mean disagreement with W's consequence (not in the paper)")
+    lam_unc: float = _f(1.0, "weight of the critics' disagreement (pixel MSE per frame, the reward's unit)", NON_NEGATIVE)
     reward: str = _f("goal", "reward: goal (the goal term alone), traj or combined (the paper's, which even with the "
                      "simulator as world model is won by not moving: docs/results.md)", one_of("traj", "goal", "combined"))
     lam_traj: float = _f(1.0, "lambda_traj of the combined reward", NON_NEGATIVE)
@@ -164,11 +161,12 @@ class Config:
             cfg.wam_config(), cfg.wm_config()
         except ValueError as err:
             raise RunError(f"--latent-size, --wam-width, --head-width, --wm-patch or --wm-width: {err}") from None
-        if cfg.critic and (cfg.world_model == "sim" or not os.path.isfile(cfg.critic)):
-            _bad("critic", cfg.critic, "an existing world_model.pt, and only with a learned world model")
-        crit = cfg.critic and WMConfig(**read_checkpoint(cfg.critic, ActionConditionedWorldModel)["config"])
-        if crit and (crit.generative or crit.layout != cfg.wm_config().layout):  # refused now, not after SFT and W
-            _bad("critic", cfg.critic, "a regression world model with this run's image size, cameras, frames and history")
+        for path in cfg.critics:  # refused now, not after SFT and W
+            if cfg.world_model == "sim" or not os.path.isfile(path):
+                _bad("critic", cfg.critic, "existing world_model.pt files, and only with a learned world model")
+            if (crit := WMConfig(**read_checkpoint(path, ActionConditionedWorldModel)["config"])).generative or \
+                    crit.layout != cfg.wm_config().layout:
+                _bad("critic", path, "a regression world model with this run's image size, cameras, frames and history")
         cfg.demos, cfg.out = cfg.demos or ur5.DEMOS[cfg.task], cfg.out or os.path.join("runs", cfg.task)
         return cfg
 
@@ -180,10 +178,13 @@ class Config:
     def views(self) -> tuple:
         return _views(self.cameras)
 
+    @property
+    def critics(self) -> list:
+        return [path for path in self.critic.split(",") if path]
+
     def wam_config(self) -> WAMConfig:
-        return WAMConfig(image_size=self.image_size, latent_size=self.latent_size, width=self.wam_width,
-                         depth=self.wam_depth, head_width=self.head_width, head_depth=self.head_depth,
-                         cameras=self.views)
+        return WAMConfig(image_size=self.image_size, latent_size=self.latent_size, width=self.wam_width, depth=self.wam_depth,
+                         head_width=self.head_width, head_depth=self.head_depth, cameras=self.views)
 
     def wm_config(self) -> WMConfig:
         return WMConfig(image_size=self.latent_size, arch=self.wm_arch, patch=self.wm_patch, width=self.wm_width,
@@ -427,8 +428,7 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     rolls out its block of the groups; the metrics are over all."""
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
     pick = np.random.default_rng([cfg.seed, it]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
-    chosen = [resets[i] for i in pick]
-    t0 = time.time()
+    chosen, t0 = [resets[i] for i in pick], time.time()
     roll = rollout.cross_model_rollout(wam, world_model, chosen, cfg.group_size, cfg.chunks, generator=g,
                                        num_steps=cfg.unipc_steps, shift=cfg.shift, num_probes=cfg.probes,
                                        lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1], critics=critics,
@@ -454,7 +454,7 @@ def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log:
     """Alg. 1 for ``cfg.iterations`` iterations; an atomic checkpoint after each, ``resume``
     continues from it if it was made with the same settings. ``on_rollout``: see ``rl_iteration``."""
     wam.freeze_video()
-    critics = (load_model(cfg.critic, ActionConditionedWorldModel, cfg.device).freeze(),) if cfg.critic else ()
+    critics = tuple(load_model(p, ActionConditionedWorldModel, cfg.device).freeze() for p in cfg.critics)
     opt = torch.optim.AdamW(wam.action_parameters(), lr=cfg.rl_lr, weight_decay=0.0)
     path, first = os.path.join(cfg.out, "rl.pt"), 0
     if resume and reusable(cfg, "rl"):

@@ -136,11 +136,11 @@ def test_a_critic_of_another_layout_is_refused_before_any_work(tmp_path):
                          ("frames", {"frames": 4})):
         wm = ActionConditionedWorldModel(replace(cfg.wm_config(), **change))
         train.save_model(str(tmp_path / name), wm)
-        critic = replace(MICRO, critic=str(tmp_path / name))
+        critic = replace(MICRO, critic=f"{tmp_path / 'ok'},{tmp_path / name}")  # comma-separated critics
         if name == "ok":
-            assert critic.resolved().critic == str(tmp_path / name)
+            assert critic.resolved().critics == [str(tmp_path / "ok")] * 2
         else:
-            with pytest.raises(train.RunError, match="--critic must be a regression world model with this run's"):
+            with pytest.raises(train.RunError, match=f"--critic must be a regression world model with this run's.*{name}'"):
                 critic.resolved()
 
 
@@ -295,12 +295,15 @@ def test_init_from_shares_only_the_stages_that_match(finished, tmp_path):
     assert json.load(open(out / "stages.json"))["rl"]["rl_lr"] == 1e-2
 
 
-def test_the_critic_weight_is_part_of_the_rl_key_only_with_a_critic(finished, tmp_path):
+def test_critics_are_comma_separated_and_their_weight_is_keyed_only_with_one(finished, tmp_path):
     key = lambda **kw: train.stage_key(replace(MICRO, **kw), "rl")  # noqa: E731
     assert key(lam_unc=5.0) == key() and key(critic="c.pt", lam_unc=5.0) != key(critic="c.pt")
     out = tmp_path / "lam"
     train.run(replace(MICRO, out=str(out), lam_unc=5.0), init_from=str(finished))
     assert os.stat(out / "rl.pt").st_ino == os.stat(finished / "rl.pt").st_ino
+    both, wm = tmp_path / "two", str(finished / "world_model.pt")  # W itself, twice, as critics: no disagreement
+    train.run(replace(MICRO, out=str(both), critic=f"{wm},{wm}"), init_from=str(finished))
+    assert [r["disagreement"] for r in map(json.loads, open(both / "metrics.jsonl")) if r["stage"] == "rl"] == [0.0] * 2
 
 
 def test_init_from_a_longer_rl_run_replays_its_first_iterations(finished, tmp_path):
