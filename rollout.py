@@ -349,8 +349,8 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     history (``disagreement [B, G, N]`` in the result). Not in the paper."""
     if not resets or group_size < 1 or num_chunks < 1:
         raise ValueError("need at least one reset, group_size >= 1 and num_chunks >= 1")
-    if critics and (isinstance(world_model, SimulatorWorldModel) or any(
-            c.config.generative or c.config.layout != world_model.config.layout for c in critics)):
+    if critics and (isinstance(world_model, SimulatorWorldModel) or not all(
+            world_model.config.accepts_critic(c.config) for c in critics)):
         raise ValueError("critics must be regression world models with the learned W's frames, cameras and history")
     part = range(len(resets)) if part is None else part
     G, N, M_all = group_size, num_chunks, len(resets) * group_size

@@ -164,8 +164,7 @@ class Config:
         for path in cfg.critics:  # refused now, not after SFT and W
             if cfg.world_model == "sim" or not os.path.isfile(path):
                 _bad("critic", cfg.critic, "existing world_model.pt files, and only with a learned world model")
-            if (crit := WMConfig(**read_checkpoint(path, ActionConditionedWorldModel)["config"])).generative or \
-                    crit.layout != cfg.wm_config().layout:
+            if not cfg.wm_config().accepts_critic(WMConfig(**read_checkpoint(path, ActionConditionedWorldModel)["config"])):
                 _bad("critic", path, "a regression world model with this run's image size, cameras, frames and history")
         cfg.demos, cfg.out = cfg.demos or ur5.DEMOS[cfg.task], cfg.out or os.path.join("runs", cfg.task)
         return cfg

@@ -85,11 +85,12 @@ class WMConfig:
     def future_poses(self) -> int:
         return int(self.frames * self.pose_hz / self.frame_hz)
 
-    @property
-    def layout(self) -> tuple:
-        """What a second model must share to predict the same frames from the same inputs (a critic)."""
-        return (self.image_size, self.cameras, self.frames, self.frame_hz, self.pose_hz, self.history_frames,
-                self.history_poses)
+    def accepts_critic(self, critic: "WMConfig") -> bool:
+        """Whether a model of config ``critic`` can score this model's consequences (``--critic``): a
+        regression model that predicts the same frames from the same inputs."""
+        layout = lambda c: (c.image_size, c.cameras, c.frames, c.frame_hz, c.pose_hz, c.history_frames,  # noqa: E731
+                            c.history_poses)
+        return not critic.generative and layout(critic) == layout(self)
 
 
 def _rotvec_to_6d(rv: torch.Tensor) -> torch.Tensor:
