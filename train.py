@@ -627,13 +627,17 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
         if made.get(stage) == stage_key(cfg, stage) and os.path.exists(src) and not os.path.exists(os.path.join(
                 cfg.out, name)) and (stage != "rl" or read_checkpoint(src, WorldActionModel)["iteration"] <= cfg.iterations):
             for f in [name] + [f for f in os.listdir(init_from) if stage == "sft" and f.startswith("sft_step")]:
-                try:
-                    os.link(os.path.join(init_from, f), os.path.join(cfg.out, f))  # writers replace files atomically,
-                except OSError:  # so the source is never changed
-                    shutil.copy2(os.path.join(init_from, f), os.path.join(cfg.out, f))
+                _link(os.path.join(init_from, f), os.path.join(cfg.out, f))
             record_stage(cfg, stage)
             print(f"   {name} from {init_from}", flush=True)
     parallel.barrier()
+
+
+def _link(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)  # every writer replaces files atomically, so the source is never changed
+    except OSError:
+        shutil.copy2(src, dst)
 
 
 def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: str | None = None) -> dict:
