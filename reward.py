@@ -152,16 +152,23 @@ def suffix_returns(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
     return out
 
 
-def group_advantages(returns: torch.Tensor, delta: float = 1e-6) -> torch.Tensor:
+def group_advantages(returns: torch.Tensor, delta: float = 1e-6, scale: str = "group") -> torch.Tensor:
     """`eq:group-advantage`: A = (R - mu_{b,k}) / (s_{b,k} + delta), mean and population std over
     the G members of group b at chunk k, ``[B, G, N]``. A group whose G returns are equal gets
-    exactly zero advantage."""
+    exactly zero advantage. ``scale="batch"`` (not in the paper) divides by one std per chunk, that
+    of R - mu_{b,k} over all B groups: a group whose members barely differ, where a learned
+    model's ranking is mostly its own noise, then gets small advantages instead of unit ones."""
     returns = _as_rewards(returns, "returns")
     _check_number("delta", delta)
     if not delta > 0:
         raise ValueError(f"delta must be > 0, got {delta!r}")
-    mu = returns.mean(1, keepdim=True)
-    s = returns.std(1, unbiased=False, keepdim=True)
-    adv = (returns - mu) / (s + delta)
+    if scale not in ("group", "batch"):
+        raise ValueError(f"scale must be 'group' or 'batch', got {scale!r}")
+    dev = returns - returns.mean(1, keepdim=True)
+    if scale == "group":
+        s = returns.std(1, unbiased=False, keepdim=True)
+    else:
+        s = dev.pow(2).mean((0, 1), keepdim=True).sqrt()
+    adv = dev / (s + delta)
     flat = returns.amax(1, keepdim=True) == returns.amin(1, keepdim=True)
     return torch.where(flat, torch.zeros((), dtype=adv.dtype), adv)

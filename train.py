@@ -106,6 +106,8 @@ class Config:
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
     # RL (Alg. 1): the paper's values, except where a help says why not (measured with the simulator as W)
+    rl_seed: int = _f(0, "RL's own seed (reset draws, rollout and FPO noise) beside --seed: runs that differ only "
+                      "in it repeat RL from the same SFT model and world model (0: RL seeded by --seed alone)", AT_LEAST_0)
     iterations: int = _f(32, "RL iterations (rollout + update; 16 at lr 3e-5 stop short, docs/results.md)", AT_LEAST_1)
     resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
                      "the expert's final frame as goal)", AT_LEAST_0)
@@ -115,6 +117,8 @@ class Config:
     group_size: int = _f(16, "G: trajectories per group", (lambda v: v >= 2, ">= 2 (one has no relative advantage)"))
     chunks: int = _f(5, "N: chunks per trajectory", AT_LEAST_1)
     gamma: float = _f(0.95, "discount of the suffix return", (lambda v: 0 <= v <= 1, "in [0, 1]"))
+    adv_scale: str = _f("group", "what divides R - group mean: group (each group's std, the paper's) or batch (one "
+                        "std per chunk over all groups; not in the paper)", one_of("group", "batch"))
     probes: int = _f(4, "Q: FPO time-noise probes per chunk", AT_LEAST_1)
     clip_eps: float = _f(0.2, "FPO clip epsilon", (lambda v: 0 < v < 1, "in (0, 1)"))
     epochs: int = _f(2, "E: passes over the stored chunks per iteration", AT_LEAST_1)
@@ -421,19 +425,20 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
 
 def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reuse_trunk: bool = True,
                  on_rollout=None, critics: tuple = ()):
-    """One pass of Alg. 1; everything random is seeded by (seed, iteration), so a resumed run
+    """One pass of Alg. 1; everything random is seeded by (seed, rl_seed, iteration), so a resumed run
     repeats the uninterrupted one. ``on_rollout(roll, resets)`` may add metrics (the experiments'
     model-space success). Returns (metrics, rollout). With several processes (parallel.py) each
     rolls out its block of the groups; the metrics are over all."""
-    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
-    pick = np.random.default_rng([cfg.seed, it]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it + (cfg.rl_seed << 40))
+    pick = np.random.default_rng([cfg.seed, it, cfg.rl_seed]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
     chosen, t0 = [resets[i] for i in pick], time.time()
     roll = rollout.cross_model_rollout(wam, world_model, chosen, cfg.group_size, cfg.chunks, generator=g,
                                        num_steps=cfg.unipc_steps, shift=cfg.shift, num_probes=cfg.probes,
                                        lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1], critics=critics,
                                        lam_unc=cfg.lam_unc, part=(part := parallel.share(cfg.groups)))
     t1 = time.time()
-    adv = reward.group_advantages(reward.suffix_returns(roll.rewards, cfg.gamma))
+    returns = parallel.cat(reward.suffix_returns(roll.rewards, cfg.gamma))  # all groups: --adv-scale batch spans them
+    adv = reward.group_advantages(returns, scale=cfg.adv_scale)[part.start: part.stop]
     stats = fpo_update(wam, roll, adv.reshape(-1), opt, epochs=cfg.epochs, minibatch=cfg.minibatch,
                        clip_eps=cfg.clip_eps, max_grad_norm=cfg.max_grad_norm, max_log_ratio=cfg.max_log_ratio,
                        generator=g, reuse_trunk=reuse_trunk)
@@ -559,9 +564,9 @@ STAGES = {
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_arch", "wm_patch", "wm_width",
                                        "wm_depth", "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
-    "rl": ("rl.pt", ("world_model", "resets", "goal_image", "groups", "group_size", "chunks", "gamma", "probes",
-                     "clip_eps", "epochs", "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio", "reward", "lam_traj",
-                     "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"), ("sft", "world_model")),
+    "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
+                     "adv_scale", "probes", "clip_eps", "epochs", "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio",
+                     "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"), ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file
 RUN_FILES = ("config.json", MANIFEST, "metrics.jsonl", "summary.json") + tuple(f for f, _, _ in STAGES.values())

@@ -122,6 +122,23 @@ def test_group_advantages_by_hand_and_invariances():
     assert torch.allclose(reward.group_advantages(3 * R + 7), A, atol=1e-4)
 
 
+def test_batch_scaled_advantages_by_hand():
+    # Two groups at one chunk: deviations (-1, 1) and (-3, 3); one std over both, sqrt(5).
+    R = torch.tensor([[[1.0], [3.0]], [[0.0], [6.0]]], dtype=torch.float64)
+    A = reward.group_advantages(R, scale="batch")
+    s = math.sqrt(5) + 1e-6
+    assert A[..., 0].flatten().tolist() == pytest.approx([-1 / s, 1 / s, -3 / s, 3 / s], rel=1e-12)
+    assert reward.group_advantages(R)[..., 0].flatten().tolist() == pytest.approx([-1, 1, -1, 1], rel=1e-5)
+    R = torch.randn(4, 16, 5, generator=torch.Generator().manual_seed(2))
+    R[1, :, 2] = 0.3  # a flat group stays exactly zero
+    A = reward.group_advantages(R, scale="batch")
+    assert torch.equal(A[1, :, 2], torch.zeros(16)) and torch.allclose(A.mean(1), torch.zeros(4, 5), atol=1e-6)
+    assert torch.allclose(A.pow(2).mean((0, 1)), torch.ones(5), atol=1e-4)  # unit scale per chunk, not per group
+    assert not torch.allclose(A.pow(2).mean(1), torch.ones(4, 5), atol=1e-2)
+    with pytest.raises(ValueError, match="scale"):
+        reward.group_advantages(R, scale="chunk")
+
+
 def test_bad_input():
     v = torch.zeros(3, 2, 3, 4, 4)
     with pytest.raises(ValueError, match="same shape"):
