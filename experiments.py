@@ -265,6 +265,9 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     truth with and without ``lam_unc`` x disagreement."""
     cfg, wm, _ = load_run(run)
     critics = (load_run(critic)[1],) if critic else ()
+    if critics and not wm.config.accepts_critic(critics[0].config):  # refused now, not after the PSNR tables
+        raise ValueError(f"{critic}: its world model cannot be {run}'s critic (a regression model with the same "
+                         "frames, cameras and history is needed)")
     if sample_steps:
         wm.config.sample_steps = sample_steps
     def held_out_psnr(source):  # the clips of the held-out play episodes of run ``source``

@@ -1,4 +1,5 @@
 """The experiments (experiments.py): Q1-Q4, world-model fidelity, gap pictures, the benchmark, figures."""
+import copy
 import json
 import os
 from dataclasses import replace
@@ -74,6 +75,16 @@ def test_fidelity_and_gap_pictures(micro_run, tmp_path):
         assert res[policy]["critic"]["mean"] == 0.0  # a world model agrees with itself on the same actions
     paths = experiments.gap(micro_run, "rl.pt", episodes=1)
     assert paths and all(os.path.getsize(p) > 0 and os.path.basename(p).startswith("rl_ep0_chunk") for p in paths)
+
+
+def test_fidelity_refuses_a_critic_of_another_layout_before_any_work(micro_run, monkeypatch):
+    cfg, wm, rest = experiments.load_run(micro_run)
+    flow = copy.deepcopy(wm)
+    flow.config = replace(flow.config, generative=True)
+    monkeypatch.setattr(experiments, "load_run", lambda r: (cfg, wm if r == micro_run else flow, rest))
+    monkeypatch.setattr(experiments, "psnr_table", lambda *a: pytest.fail("PSNR measured before the critic was checked"))
+    with pytest.raises(ValueError, match="cannot be .* critic"):
+        experiments.fidelity(micro_run, critic="runs/flow")
 
 
 def test_bench_reports_every_row(micro_run):
