@@ -119,6 +119,9 @@ class Config:
     gamma: float = _f(0.95, "discount of the suffix return", (lambda v: 0 <= v <= 1, "in [0, 1]"))
     adv_scale: str = _f("group", "what divides R - group mean: group (each group's std, the paper's) or batch (one "
                         "std per chunk over all groups; not in the paper)", one_of("group", "batch"))
+    adv_sign: str = _f("both", "advantages FPO follows: both (the paper's) or positive (negative ones set to 0, not in "
+                       "the paper: the update pulls toward the better members and never pushes away from the worse)",
+                       one_of("both", "positive"))
     probes: int = _f(4, "Q: FPO time-noise probes per chunk", AT_LEAST_1)
     clip_eps: float = _f(0.2, "FPO clip epsilon", (lambda v: 0 < v < 1, "in (0, 1)"))
     epochs: int = _f(2, "E: passes over the stored chunks per iteration", AT_LEAST_1)
@@ -439,6 +442,8 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     t1 = time.time()
     returns = parallel.cat(reward.suffix_returns(roll.rewards, cfg.gamma))  # all groups: --adv-scale batch spans them
     adv = reward.group_advantages(returns, scale=cfg.adv_scale)[part.start: part.stop]
+    if cfg.adv_sign == "positive":
+        adv = adv.clamp_min(0.0)
     stats = fpo_update(wam, roll, adv.reshape(-1), opt, epochs=cfg.epochs, minibatch=cfg.minibatch,
                        clip_eps=cfg.clip_eps, max_grad_norm=cfg.max_grad_norm, max_log_ratio=cfg.max_log_ratio,
                        generator=g, reuse_trunk=reuse_trunk)
@@ -565,8 +570,9 @@ STAGES = {
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_arch", "wm_patch", "wm_width",
                                        "wm_depth", "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
-                     "adv_scale", "probes", "clip_eps", "epochs", "minibatch", "rl_lr", "max_grad_norm", "max_log_ratio",
-                     "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"), ("sft", "world_model")),
+                     "adv_scale", "adv_sign", "probes", "clip_eps", "epochs", "minibatch", "rl_lr", "max_grad_norm",
+                     "max_log_ratio", "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"),
+           ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file
 RUN_FILES = ("config.json", MANIFEST, "metrics.jsonl", "summary.json") + tuple(f for f, _, _ in STAGES.values())

@@ -295,11 +295,12 @@ def test_init_from_shares_only_the_stages_that_match(finished, tmp_path):
     assert json.load(open(out / "stages.json"))["rl"]["rl_lr"] == 1e-2
 
 
-def test_rl_seed_and_adv_scale_redo_only_rl(finished, tmp_path):
+def test_rl_seed_and_advantage_settings_redo_only_rl(finished, tmp_path):
     def rl_rows(run):
         return [json.loads(line) for line in open(run / "metrics.jsonl") if '"stage": "rl"' in line]
 
-    for name, change in (("rl_seed", {"rl_seed": 1}), ("batch", {"adv_scale": "batch"})):
+    changes = (("rl_seed", {"rl_seed": 1}), ("batch", {"adv_scale": "batch"}), ("pos", {"adv_sign": "positive"}))
+    for name, change in changes:
         out = tmp_path / name
         train.run(replace(MICRO, out=str(out), **change), init_from=str(finished))
         for f in ("sft.pt", "world_model.pt"):
@@ -308,6 +309,8 @@ def test_rl_seed_and_adv_scale_redo_only_rl(finished, tmp_path):
     first, other, batch = rl_rows(finished)[0], rl_rows(tmp_path / "rl_seed")[0], rl_rows(tmp_path / "batch")[0]
     assert other["reward"] != first["reward"]  # other resets or noise
     assert batch["reward"] == first["reward"] and batch["adv_std"] != first["adv_std"]  # same rollout, other scale
+    pos = rl_rows(tmp_path / "pos")[0]
+    assert pos["reward"] == first["reward"] and pos["adv_mean"] > 0.1 > abs(first["adv_mean"])  # the negatives gone
 
 
 def test_critics_are_comma_separated_and_their_weight_is_keyed_only_with_one(finished, tmp_path):
@@ -362,7 +365,8 @@ BAD_FLAGS = [("--iterations", "-1"), ("--groups", "0"), ("--sft-steps", "0"), ("
              ("--minibatch", "0"), ("--eval-episodes", "0"), ("--clip-eps", "1.0"), ("--gamma", "1.5"),
              ("--rl-lr", "nan"), ("--demos", "3"), ("--cameras", "front,top"), ("--device", "tpu"),
              ("--reward", "both"), ("--lam-goal", "-1"), ("--wam-width", "30"), ("--critic", "/nonexistent.pt"),
-             ("--lam-unc", "-1"), ("--rl-seed", "-1"), ("--adv-scale", "chunk")]
+             ("--lam-unc", "-1"), ("--rl-seed", "-1"), ("--adv-scale", "chunk"),
+             ("--adv-sign", "negative")]
 
 
 @pytest.mark.parametrize("flag,value", BAD_FLAGS)
