@@ -657,8 +657,9 @@ def record_stage(cfg: Config, stage: str) -> None:
 
 
 def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -> None:
-    """The run directory: a fresh run refuses one holding a run unless ``overwrite``; ``init_from`` links
-    in another run's stage files of this run's settings (rl.pt if <= --iterations, else RL replays)."""
+    """The run directory: a fresh run refuses one holding a run unless ``overwrite``; ``init_from`` (one run
+    directory, or several comma-separated) links in, for each stage, the file of the first directory whose
+    record matches this run's settings (rl.pt if <= --iterations, else RL replays)."""
     existing = sorted(f for f in (os.listdir(cfg.out) if os.path.isdir(cfg.out) else ())
                       if f in RUN_FILES or (f.startswith("sft_step") and f.endswith(".pt")))
     parallel.barrier()  # every process has looked before rank 0 changes anything
@@ -669,16 +670,25 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
         for f in existing if parallel.is_main() else ():
             os.remove(os.path.join(cfg.out, f))
     os.makedirs(cfg.out, exist_ok=True)
-    made = _manifest(init_from) if init_from and parallel.is_main() else {}
+    made = {d: _manifest(d) for d in init_sources(init_from)} if parallel.is_main() else {}
     for stage, (name, _, _) in STAGES.items():
-        src = os.path.join(init_from or "", name)
-        if made.get(stage) == stage_key(cfg, stage) and os.path.exists(src) and not os.path.exists(os.path.join(
-                cfg.out, name)) and (stage != "rl" or read_checkpoint(src, WorldActionModel)["iteration"] <= cfg.iterations):
-            for f in [name] + [f for f in os.listdir(init_from) if stage == "sft" and f.startswith("sft_step")]:
-                _link(os.path.join(init_from, f), os.path.join(cfg.out, f))
-            record_stage(cfg, stage)
-            print(f"   {name} from {init_from}", flush=True)
+        if os.path.exists(os.path.join(cfg.out, name)):
+            continue
+        for d, record in made.items():
+            src = os.path.join(d, name)
+            if record.get(stage) == stage_key(cfg, stage) and os.path.exists(src) and (
+                    stage != "rl" or read_checkpoint(src, WorldActionModel)["iteration"] <= cfg.iterations):
+                for f in [name] + [f for f in os.listdir(d) if stage == "sft" and f.startswith("sft_step")]:
+                    _link(os.path.join(d, f), os.path.join(cfg.out, f))
+                record_stage(cfg, stage)
+                print(f"   {name} from {d}", flush=True)
+                break
     parallel.barrier()
+
+
+def init_sources(init_from: str | None) -> list:
+    """The directories of ``--init-from A[,B...]``, in the order they are searched."""
+    return [d for d in (init_from or "").split(",") if d]
 
 
 def _link(src: str, dst: str) -> None:
@@ -834,11 +844,13 @@ def main(argv=None):
     p.add_argument("--resume", action="store_true", help="continue the run in --out: reuse every finished stage made "
                    "with the same settings (a stage made with others is an error naming them), continue RL from rl.pt")
     p.add_argument("--overwrite", action="store_true", help="replace the run that --out holds (default: refuse)")
-    p.add_argument("--init-from", default=None, metavar="DIR", help="start from another run's finished stages "
-                   "whose settings match this run's (linked into --out), e.g. a new --rl-lr on the same SFT model")
+    p.add_argument("--init-from", default=None, metavar="DIR[,DIR...]", help="start from other runs' finished "
+                   "stages whose settings match this run's (linked into --out; each stage from the first directory "
+                   "that has it), e.g. a new --rl-lr on the same SFT model")
     a = p.parse_args(argv)
-    if a.init_from and not os.path.isfile(os.path.join(a.init_from, MANIFEST)):
-        p.error(f"--init-from {a.init_from!r}: not a run directory (no {MANIFEST})")
+    for d in init_sources(a.init_from):
+        if not os.path.isfile(os.path.join(d, MANIFEST)):
+            p.error(f"--init-from {d!r}: not a run directory (no {MANIFEST})")
     try:
         return run(config_from(a, a.tiny), resume=a.resume, overwrite=a.overwrite, init_from=a.init_from)
     except RunError as err:

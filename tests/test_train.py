@@ -318,6 +318,21 @@ def test_init_from_shares_only_the_stages_that_match(finished, tmp_path):
     assert json.load(open(out / "stages.json"))["rl"]["rl_lr"] == 1e-2
 
 
+def test_init_from_several_directories_takes_each_stage_from_the_first_that_matches(finished, tmp_path, capsys):
+    other, copy, out = tmp_path / "wm1", tmp_path / "copy", tmp_path / "both"
+    train.run(replace(MICRO, out=str(other), wm_seed=1, iterations=1), init_from=str(finished))
+    shutil.copytree(finished, copy)  # the same records in files of their own
+    train.run(replace(MICRO, out=str(out), wm_seed=1), init_from=f"{copy},{finished},{other}")
+    for name in ("demos.npz", "play.npz", "sft.pt", "sft_step2.pt"):
+        assert os.stat(out / name).st_ino == os.stat(copy / name).st_ino, name  # the first directory's
+    assert os.stat(out / "world_model.pt").st_ino == os.stat(other / "world_model.pt").st_ino  # the only match
+    assert os.stat(out / "rl.pt").st_ino not in {os.stat(d / "rl.pt").st_ino for d in (finished, copy, other)}
+    with pytest.raises(SystemExit):
+        train.main(["--tiny", "--out", str(tmp_path / "x"), "--init-from", f"{finished},{tmp_path / 'nope'}"])
+    assert f"--init-from '{tmp_path / 'nope'}': not a run directory" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
 def test_rl_seed_and_advantage_settings_redo_only_rl(finished, tmp_path):
     changes = (("rl_seed", {"rl_seed": 1}), ("batch", {"adv_scale": "batch"}), ("pos", {"adv_sign": "positive"}),
                ("kl", {"target_kl": 1e-12}), ("fpp", {"objective": "fpo++"}))
