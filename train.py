@@ -64,6 +64,11 @@ def _views(cameras: str) -> tuple:
     return tuple(c.strip() for c in cameras.split(",") if c.strip())
 
 
+def _paths(text: str | None) -> list:
+    """The paths of a comma-separated flag (``--critic A,B``, ``--init-from A,B``), in order."""
+    return [path for path in (text or "").split(",") if path]
+
+
 @dataclass
 class Config:
     """Every hyperparameter of a run; each is the command-line flag of the same name."""
@@ -195,7 +200,7 @@ class Config:
 
     @property
     def critics(self) -> list:
-        return [path for path in self.critic.split(",") if path]
+        return _paths(self.critic)
 
     def wam_config(self) -> WAMConfig:
         return WAMConfig(image_size=self.image_size, latent_size=self.latent_size, width=self.wam_width, depth=self.wam_depth,
@@ -670,7 +675,7 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
         for f in existing if parallel.is_main() else ():
             os.remove(os.path.join(cfg.out, f))
     os.makedirs(cfg.out, exist_ok=True)
-    made = {d: _manifest(d) for d in init_sources(init_from)} if parallel.is_main() else {}
+    made = {d: _manifest(d) for d in _paths(init_from)} if parallel.is_main() else {}
     for stage, (name, _, _) in STAGES.items():
         if os.path.exists(os.path.join(cfg.out, name)):
             continue
@@ -684,11 +689,6 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
                 print(f"   {name} from {d}", flush=True)
                 break
     parallel.barrier()
-
-
-def init_sources(init_from: str | None) -> list:
-    """The directories of ``--init-from A[,B...]``, in the order they are searched."""
-    return [d for d in (init_from or "").split(",") if d]
 
 
 def _link(src: str, dst: str) -> None:
@@ -848,7 +848,7 @@ def main(argv=None):
                    "stages whose settings match this run's (linked into --out; each stage from the first directory "
                    "that has it), e.g. a new --rl-lr on the same SFT model")
     a = p.parse_args(argv)
-    for d in init_sources(a.init_from):
+    for d in _paths(a.init_from):
         if not os.path.isfile(os.path.join(d, MANIFEST)):
             p.error(f"--init-from {d!r}: not a run directory (no {MANIFEST})")
     try:
