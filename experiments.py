@@ -993,18 +993,22 @@ def main(argv=None):
         p = train.config_parser("experiments.py q2", COMMANDS[cmd] + ". Takes every flag of train.py.")
         p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default 0 1 2)")
         p.add_argument("--results", default=None, help="per-trial outcomes (default results/q2_<task>.json)")
-        p.add_argument("--init-from", default=None, metavar="DIR", help="a run whose matching stages the first seed "
-                       "starts from (e.g. its SFT model)")
+        p.add_argument("--init-from", default=None, metavar="DIR[,DIR...]", help="runs whose matching stages the "
+                       "first seed starts from (e.g. an SFT model; each stage from the first directory that has it)")
         p.add_argument("--arms", nargs="+", choices=Q2_ARMS, default=list(Q2_ARMS),
                        help="the arms to run (default all; sft and rl_learned come from one run)")
         a = p.parse_args(rest)
+        train.check_init_from(p, a.init_from)
         try:
             cfg = train.config_from(a).resolved()
         except ValueError as err:
             p.error(str(err))
         out = a.out or os.path.join("runs", f"q2_{cfg.task}")
-        return q2(replace(cfg, out=out), a.seeds, out, a.results or os.path.join("results", f"q2_{cfg.task}.json"),
-                  a.init_from, tuple(a.arms))
+        try:
+            return q2(replace(cfg, out=out), a.seeds, out, a.results or os.path.join("results", f"q2_{cfg.task}.json"),
+                      a.init_from, tuple(a.arms))
+        except train.RunError as err:
+            p.error(str(err))
     if cmd == "gather":
         p = argparse.ArgumentParser(prog="experiments.py gather", description=COMMANDS[cmd])
         p.add_argument("--runs", nargs="+", required=True, help="finished run directories (the first is the base)")

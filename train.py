@@ -691,6 +691,13 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
     parallel.barrier()
 
 
+def check_init_from(p: argparse.ArgumentParser, text: str | None) -> None:
+    """--init-from's usage error, before anything is written: each directory must hold a run."""
+    for d in _paths(text):
+        if not os.path.isfile(os.path.join(d, MANIFEST)):
+            p.error(f"--init-from {d!r}: not a run directory (no {MANIFEST})")
+
+
 def _link(src: str, dst: str) -> None:
     try:
         os.link(src, dst)  # every writer replaces files atomically, so the source is never changed
@@ -848,9 +855,7 @@ def main(argv=None):
                    "stages whose settings match this run's (linked into --out; each stage from the first directory "
                    "that has it), e.g. a new --rl-lr on the same SFT model")
     a = p.parse_args(argv)
-    for d in _paths(a.init_from):
-        if not os.path.isfile(os.path.join(d, MANIFEST)):
-            p.error(f"--init-from {d!r}: not a run directory (no {MANIFEST})")
+    check_init_from(p, a.init_from)
     try:
         return run(config_from(a, a.tiny), resume=a.resume, overwrite=a.overwrite, init_from=a.init_from)
     except RunError as err:

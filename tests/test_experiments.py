@@ -94,7 +94,7 @@ def test_bench_reports_every_row(micro_run):
     assert res["sim_frames_per_s_per_view"]["ratio"] > 1 and 0 < res["sft"]["fraction_of_peak"] < 1
 
 
-def test_help_lists_the_experiments(capsys):
+def test_help_lists_the_experiments(capsys, tmp_path):
     with pytest.raises(SystemExit):
         experiments.main(["--help"])
     text = capsys.readouterr().out
@@ -105,6 +105,10 @@ def test_help_lists_the_experiments(capsys):
     with pytest.raises(SystemExit):
         experiments.main(["q4", "--run", ".", "--groups", "0"])
     assert "--groups must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        experiments.main(["q2", "--out", str(tmp_path / "q2"), "--init-from", str(tmp_path / "nope")])
+    assert f"--init-from '{tmp_path / 'nope'}': not a run directory" in capsys.readouterr().err
+    assert not (tmp_path / "q2").exists()  # refused before anything is written
 
 
 def test_figure_ticks_are_round_and_inside_the_range():
