@@ -14,6 +14,7 @@ next to them; nothing in the method imports this file.
     python experiments.py gap --run runs/laptop
     python experiments.py bench --run runs/laptop
     python experiments.py processes
+    python experiments.py paired --a results/A.json --b results/B.json
 """
 from __future__ import annotations
 
@@ -727,6 +728,39 @@ def gather(runs: list, out: str) -> dict:
     return {"runs": rows, "pooled": pool}
 
 
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar test of paired trials: of the ``b + c`` discordant ones (``b`` won only
+    by one policy, ``c`` only by the other), the Binomial(b + c, 1/2) probability of a split at least
+    as uneven, doubled."""
+    n = b + c
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2 ** n) if n else 1.0
+
+
+def paired(a_path: str, b_path: str, arm: str = "rl") -> dict:
+    """Two ``gather`` tables compared trial by trial on the same held-out trials (run i of one
+    against run i of the other): how many of ``arm``'s trials succeed with both, only with A, only
+    with B, the exact McNemar p of the difference, and whether the two SFT arms agree trial by trial
+    (then both started from the same SFT models and the runs differ only in what came after)."""
+    a, b = (json.load(open(p)) for p in (a_path, b_path))
+    if len(a["runs"]) != len(b["runs"]):
+        raise ValueError(f"{a_path} holds {len(a['runs'])} runs, {b_path} {len(b['runs'])}")
+    counts, same_sft = {"both": 0, "a_only": 0, "b_only": 0, "neither": 0}, True
+    for ra, rb in zip(a["runs"], b["runs"]):
+        for name in ("sft", arm):
+            ea, eb = ra["eval"][name], rb["eval"][name]
+            if ea["first_seed"] != eb["first_seed"] or len(ea["outcomes"]) != len(eb["outcomes"]):
+                raise ValueError(f"{ra['run']} and {rb['run']} were not evaluated on the same held-out trials")
+        same_sft &= ra["eval"]["sft"]["outcomes"] == rb["eval"]["sft"]["outcomes"]
+        for x, y in zip(ra["eval"][arm]["outcomes"], rb["eval"][arm]["outcomes"]):
+            counts["both" if x and y else "a_only" if x else "b_only" if y else "neither"] += 1
+    res = {**counts, "trials": sum(counts.values()), "mcnemar_p": mcnemar_exact(counts["a_only"], counts["b_only"]),
+           "same_sft": same_sft}
+    print(f"{arm}: {res['both']} both, {res['a_only']} only A ({a_path}), {res['b_only']} only B ({b_path}), "
+          f"{res['neither']} neither, of {res['trials']}; exact McNemar p = {res['mcnemar_p']:.3g}; "
+          f"SFT arms {'agree' if same_sft else 'differ'} trial by trial", flush=True)
+    return res
+
+
 # ------------------------------------------------------------------------------------ figures (Pillow only)
 
 COLORS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189)]
@@ -961,6 +995,7 @@ COMMANDS = {
     "reward": "before RL: AUROC of each reward term against true success, simulator vs learned world model "
               "(reward_truth.json)",
     "gather": "one table of finished runs, e.g. a settings sweep (results JSON with per-trial outcomes)",
+    "paired": "two gathered tables compared trial by trial on the same held-out trials (exact McNemar test)",
     "fidelity": "world models against the simulator: PSNR, classifier and reward AUROC vs the truth, training time",
     "gap": "imagined / world-model / simulator strips of held-out episodes (pictures/*.png)",
     "bench": "speed measured side by side in one run (bench.json)",
@@ -1018,6 +1053,19 @@ def main(argv=None):
             if not os.path.isfile(os.path.join(run, "summary.json")):
                 p.error(f"--runs: {run!r} is not a finished run directory (no summary.json)")
         return gather(a.runs, a.out)
+    if cmd == "paired":
+        p = argparse.ArgumentParser(prog="experiments.py paired", description=COMMANDS[cmd])
+        p.add_argument("--a", required=True, help="a results JSON written by 'experiments.py gather'")
+        p.add_argument("--b", required=True, help="another, with as many runs, evaluated on the same trials")
+        p.add_argument("--arm", choices=("sft", "rl"), default="rl", help="the arm compared (default rl)")
+        a = p.parse_args(rest)
+        for path in (a.a, a.b):
+            if not os.path.isfile(path):
+                p.error(f"{path!r}: no such file")
+        try:
+            return paired(a.a, a.b, a.arm)
+        except (ValueError, KeyError) as err:
+            p.error(f"not two gather tables of the same trials: {err}")
     if cmd == "processes":
         p = argparse.ArgumentParser(prog="experiments.py processes", description=COMMANDS[cmd] + ": the full run's "
                                     "models and RL settings, " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in

@@ -122,6 +122,39 @@ def test_auroc_by_hand():
     assert experiments.auroc([1, 1], [0, 1]) == 0.5 and np.isnan(experiments.auroc([1, 2], [1, 1]))
 
 
+def test_mcnemar_exact_by_hand():
+    assert experiments.mcnemar_exact(5, 0) == 2 / 32  # all five discordant trials one way
+    assert experiments.mcnemar_exact(1, 9) == experiments.mcnemar_exact(9, 1) == 2 * (1 + 10) / 1024
+    assert experiments.mcnemar_exact(3, 3) == 1.0 and experiments.mcnemar_exact(0, 0) == 1.0
+
+
+def _table(path, runs):
+    """A gather table of runs given as (first_seed, sft outcomes, rl outcomes)."""
+    train.write_json(str(path), {"runs": [{"run": f"r{i}", "eval": {
+        "sft": {"first_seed": s, "outcomes": sft, "control_steps": [None] * len(sft)},
+        "rl": {"first_seed": s, "outcomes": rl, "control_steps": [None] * len(rl)}}}
+        for i, (s, sft, rl) in enumerate(runs)]})
+    return str(path)
+
+
+def test_paired_counts_trials_and_refuses_other_trials(tmp_path, capsys):
+    a = _table(tmp_path / "a.json", [(7, [True, False], [True, True]), (9, [False], [False])])
+    b = _table(tmp_path / "b.json", [(7, [True, False], [False, True]), (9, [False], [True])])
+    res = experiments.paired(a, b)
+    assert (res["both"], res["a_only"], res["b_only"], res["neither"], res["trials"]) == (1, 1, 1, 0, 3)
+    assert res["mcnemar_p"] == 1.0 and res["same_sft"]
+    other_sft = _table(tmp_path / "c.json", [(7, [False, False], [True, True]), (9, [False], [False])])
+    assert not experiments.paired(a, other_sft)["same_sft"]
+    other_trials = _table(tmp_path / "d.json", [(8, [True, False], [True, True]), (9, [False], [False])])
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        experiments.main(["paired", "--a", a, "--b", other_trials])
+    assert "not evaluated on the same held-out trials" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        experiments.main(["paired", "--a", a, "--b", _table(tmp_path / "e.json", [(7, [True], [True])])])
+    assert "holds 2 runs" in capsys.readouterr().err
+
+
 def test_bootstrap_interval_resamples_states():
     truth = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 0], [1, 1, 0]], bool)
     assert experiments.bootstrap_ci(experiments.auroc, truth.astype(float), truth) == [1.0, 1.0]
