@@ -135,6 +135,9 @@ class Config:
     epochs: int = _f(2, "E: passes over the stored chunks per iteration", AT_LEAST_1)
     minibatch: int = _f(64, "chunks per FPO minibatch", AT_LEAST_1)
     rl_lr: float = _f(3e-5, "action-head learning rate (AdamW; at 1e-5 the policy hardly moves)", POSITIVE)
+    rl_lr_schedule: str = _f("constant", "the RL learning rate over the iterations: constant (the paper names no "
+                             "schedule) or linear: --rl-lr at iteration 1, decaying to 0 at --iterations (cleanrl's "
+                             "anneal_lr; not in the paper)", one_of("constant", "linear"))
     max_grad_norm: float = _f(5.0, "gradient-norm clip", POSITIVE)
     max_log_ratio: float = _f(5.0, "straight-through clamp of the FPO log-ratio", POSITIVE)
     stop_cfm_growth: float = _f(0.0, "end RL before the first iteration whose loss_old (the action head's CFM loss on "
@@ -462,6 +465,8 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it + (cfg.rl_seed << 40))
     pick = np.random.default_rng([cfg.seed, it, cfg.rl_seed]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
     chosen, t0 = [resets[i] for i in pick], time.time()
+    for group in opt.param_groups:
+        group["lr"] = cfg.rl_lr * (1 - it / cfg.iterations if cfg.rl_lr_schedule == "linear" else 1.0)
     roll = rollout.cross_model_rollout(wam, world_model, chosen, cfg.group_size, cfg.chunks, generator=g,
                                        num_steps=cfg.unipc_steps, shift=cfg.shift, num_probes=cfg.probes,
                                        lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1], critics=critics,
@@ -484,7 +489,7 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     return {"iteration": it + 1, "r_traj": parallel.cat(roll.r_traj).mean().item(),
             "r_goal": parallel.cat(roll.r_goal).mean().item(), "reward": parallel.cat(roll.rewards).mean().item(),
             "adv_mean": adv.mean().item(), "adv_std": adv.std().item(), "adv_abs_max": adv.abs().max().item(),
-            **stats, **extra, "rollout_s": t1 - t0, "update_s": t2 - t1}, roll
+            "lr": opt.param_groups[0]["lr"], **stats, **extra, "rollout_s": t1 - t0, "update_s": t2 - t1}, roll
 
 
 def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log: Log, resume: bool, on_rollout=None):
@@ -612,8 +617,8 @@ STAGES = {
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_arch", "wm_patch", "wm_width",
                                        "wm_depth", "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
-                     "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr", "max_grad_norm",
-                     "max_log_ratio", "target_kl", "stop_cfm_growth", "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"),
+                     "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr", "rl_lr_schedule",
+                     "iterations", "max_grad_norm", "max_log_ratio", "target_kl", "stop_cfm_growth", "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"),
            ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file
@@ -623,7 +628,8 @@ RUN_FILES = ("config.json", MANIFEST, "metrics.jsonl", "summary.json") + tuple(f
 def stage_key(cfg: Config, stage: str) -> dict:
     """The values of every field that ``stage``'s result depends on, its upstream stages' included."""
     _, own, upstream = STAGES[stage]
-    key = {name: getattr(cfg, name) for name in own if name != "lam_unc" or cfg.critic}  # no critic: moot
+    moot = {"lam_unc": not cfg.critic, "iterations": cfg.rl_lr_schedule == "constant"}  # a longer run extends a constant one
+    key = {name: getattr(cfg, name) for name in own if not moot.get(name)}
     for up in (u for u in upstream if u != "policy" or cfg.policy_episodes):  # no policy data: no SFT upstream
         key.update(stage_key(cfg, up))
     return dict(sorted(key.items()))

@@ -354,6 +354,19 @@ def test_rl_seed_and_advantage_settings_redo_only_rl(finished, tmp_path):
     assert fpp["loss_old"] == pytest.approx(first["loss_old"], rel=1e-5)  # the mean of the per-probe losses
 
 
+def test_linear_lr_schedule_decays_to_zero_at_the_last_iteration_and_keys_the_iterations(finished, tmp_path):
+    assert [r["lr"] for r in rl_rows(finished)] == [MICRO.rl_lr] * 2  # constant
+    cfg = replace(MICRO, out=str(tmp_path / "lin"), iterations=4, rl_lr_schedule="linear")
+    train.run(cfg, init_from=str(finished))
+    rows = rl_rows(tmp_path / "lin")
+    assert [r["lr"] for r in rows] == pytest.approx([1e-3, 7.5e-4, 5e-4, 2.5e-4])
+    assert rows[0]["reward"] == rl_rows(finished)[0]["reward"]  # iteration 1 is the constant run's
+    key = lambda **kw: train.stage_key(replace(MICRO, **kw), "rl")  # noqa: E731
+    assert key(iterations=3) == key() and key(iterations=3, rl_lr_schedule="linear") != key(rl_lr_schedule="linear")
+    with pytest.raises(train.RunError, match="--iterations 4"):  # a longer run would not repeat this one's schedule
+        train.run(replace(cfg, iterations=6), resume=True)
+
+
 def test_stop_cfm_growth_keeps_the_policy_before_the_iteration_past_it_and_resume_keeps_it_stopped(finished, tmp_path):
     l1, l2 = (r["loss_old"] for r in rl_rows(finished))
     assert l2 > l1  # the micro run's loss grows, so a factor between 1 and l2 / l1 stops it at iteration 2
