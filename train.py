@@ -617,8 +617,9 @@ STAGES = {
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_arch", "wm_patch", "wm_width",
                                        "wm_depth", "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
-                     "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr", "rl_lr_schedule",
-                     "iterations", "max_grad_norm", "max_log_ratio", "target_kl", "stop_cfm_growth", "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"),
+                     "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",
+                     "rl_lr_schedule", "iterations", "max_grad_norm", "max_log_ratio", "target_kl", "stop_cfm_growth",
+                     "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"),
            ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file
