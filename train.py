@@ -113,7 +113,8 @@ class Config:
     # RL (Alg. 1): the paper's values, except where a help says why not (measured with the simulator as W)
     rl_seed: int = _f(0, "RL's own seed (reset draws, rollout and FPO noise) beside --seed: runs that differ only "
                       "in it repeat RL from the same SFT model and world model (0: RL seeded by --seed alone)", AT_LEAST_0)
-    iterations: int = _f(32, "RL iterations (rollout + update; 16 at lr 3e-5 stop short, docs/results.md)", AT_LEAST_1)
+    iterations: int = _f(32, "RL iterations (rollout + update; 16 at lr 3e-5 stop short, 64 with the linear schedule "
+                         "lose what 32 gain, docs/results.md)", AT_LEAST_1)
     resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
                      "the expert's final frame as goal)", AT_LEAST_0)
     goal_image: str = _f("frame", "I_g*: the reset's final expert frame, or (learned world model) model: the world "
