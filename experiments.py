@@ -289,6 +289,8 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     resets = held_out_resets(cfg.task, groups, cfg.eval_first_seed + 900_000, cfg.image_size, cfg.views)
     for policy, path in (("sft", os.path.join(run, "sft.pt")), ("rl", rl_policy or os.path.join(run, "rl.pt"))):
         wam = train.load_model(path, WorldActionModel, cfg.device).eval()
+        print(f"   {policy}: {groups} states x {group_size} rollouts of {path} in the world model, then in the simulator "
+              "for the truth ...", flush=True)  # minutes each on a CPU
         roll = rollout.cross_model_rollout(wam, wm, resets, group_size, cfg.chunks, generator=torch.Generator().manual_seed(3),
                                            num_steps=cfg.unipc_steps, shift=cfg.shift, critics=critics)
         truth = sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size)
