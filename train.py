@@ -118,7 +118,8 @@ class Config:
     resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
                      "the expert's final frame as goal)", AT_LEAST_0)
     goal_image: str = _f("frame", "I_g*: the reset's final expert frame, or (learned world model) model: the world "
-                         "model's own prediction of that episode's actions", one_of("frame", "model"))
+                         "model's own prediction of that episode's actions (not better in RL with the U-Net, "
+                         "docs/results.md)", one_of("frame", "model"))
     groups: int = _f(8, "B: groups (reset states) per iteration", AT_LEAST_1)
     group_size: int = _f(16, "G: trajectories per group", (lambda v: v >= 2, ">= 2 (one has no relative advantage)"))
     chunks: int = _f(5, "N: chunks per trajectory", AT_LEAST_1)
