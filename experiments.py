@@ -763,6 +763,49 @@ def paired(a_path: str, b_path: str, arm: str = "rl") -> dict:
     return res
 
 
+def curves(paths: list, last: int = 8) -> list:
+    """The curve-derived columns of docs/results.md's tables, from ``gather`` tables: per run the
+    held-out success of both arms, the policy's CFM loss on its own samples (first -> last), the
+    simulator's success of the training rollouts (peak, its iteration, mean of the last ``last``
+    iterations; with the simulator as W), the critics' disagreement (first -> max -> mean of the
+    last ``last``), the reward (mean of the first ``last`` -> of the last ``last``), and the approx
+    KL and clip fraction (median and max over iterations)."""
+    rows = []
+    for path in paths:
+        for run in json.load(open(path))["runs"]:
+            c = run["curve"]
+
+            def col(k):
+                return [r[k] for r in c if r.get(k) is not None]
+
+            row = {"run": run["run"], **{arm: float(np.mean(run["eval"][arm]["outcomes"])) for arm in ("sft", "rl")}}
+            if lo := col("loss_old"):
+                row["loss_old"] = [lo[0], lo[-1]]
+            if sim := col("sim_success"):
+                row["sim_success"] = {"peak": max(sim), "at": c[int(np.argmax([r["sim_success"] for r in c]))]["iteration"],
+                                      "last": float(np.mean(sim[-last:]))}
+            if dis := col("disagreement"):
+                row["disagreement"] = [dis[0], max(dis), float(np.mean(dis[-last:]))]
+            if rew := col("reward"):
+                row["reward"] = [float(np.mean(rew[:last])), float(np.mean(rew[-last:]))]
+            for k in ("approx_kl", "clip_frac"):
+                if v := col(k):
+                    row[k] = [float(np.median(v)), max(v)]
+            rows.append(row)
+            text = [f"{row['run']:40s} sft {row['sft']:6.1%}  rl {row['rl']:6.1%}"]
+            if "loss_old" in row:
+                text.append("loss_old {:.2f} -> {:.2f}".format(*row["loss_old"]))
+            if "sim_success" in row:
+                text.append("sim success peak {peak:.2f} ({at}), last {last:.2f}".format(**row["sim_success"]))
+            if "disagreement" in row:
+                text.append("disagreement {:.0f} -> {:.0f} -> {:.0f}".format(*row["disagreement"]))
+            if "reward" in row:
+                text.append("reward {:.0f} -> {:.0f}".format(*row["reward"]))
+            text += [f"{k} median {row[k][0]:.2g} max {row[k][1]:.2g}" for k in ("approx_kl", "clip_frac") if k in row]
+            print("  ".join(text), flush=True)
+    return rows
+
+
 # ------------------------------------------------------------------------------------ figures (Pillow only)
 
 COLORS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189)]
@@ -998,6 +1041,7 @@ COMMANDS = {
               "(reward_truth.json)",
     "gather": "one table of finished runs, e.g. a settings sweep (results JSON with per-trial outcomes)",
     "paired": "two gathered tables compared trial by trial on the same held-out trials (exact McNemar test)",
+    "curves": "the curve-derived columns of docs/results.md's tables (loss_old, disagreement, ...) from gathered tables",
     "fidelity": "world models against the simulator: PSNR, classifier and reward AUROC vs the truth, training time",
     "gap": "imagined / world-model / simulator strips of held-out episodes (pictures/*.png)",
     "bench": "speed measured side by side in one run (bench.json)",
@@ -1068,6 +1112,18 @@ def main(argv=None):
             return paired(a.a, a.b, a.arm)
         except (ValueError, KeyError) as err:
             p.error(f"not two gather tables of the same trials: {err}")
+    if cmd == "curves":
+        p = argparse.ArgumentParser(prog="experiments.py curves", description=COMMANDS[cmd])
+        p.add_argument("--results", nargs="+", required=True, help="results JSON files written by 'experiments.py gather'")
+        p.add_argument("--last", type=_positive("--last"), default=8, help="iterations the late means span (default 8)")
+        a = p.parse_args(rest)
+        for path in a.results:
+            if not os.path.isfile(path):
+                p.error(f"{path!r}: no such file")
+        try:
+            return curves(a.results, a.last)
+        except (ValueError, KeyError, TypeError) as err:
+            p.error(f"not a gather table: {err}")
     if cmd == "processes":
         p = argparse.ArgumentParser(prog="experiments.py processes", description=COMMANDS[cmd] + ": the full run's "
                                     "models and RL settings, " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in

@@ -155,6 +155,23 @@ def test_paired_counts_trials_and_refuses_other_trials(tmp_path, capsys):
     assert "holds 2 runs" in capsys.readouterr().err
 
 
+def test_curves_summarise_a_gathered_curve(tmp_path, capsys):
+    curve = [{"iteration": i + 1, "reward": -10.0 * (3 - i), "loss_old": 0.5 + i, "sim_success": [0.1, 0.4, 0.2][i],
+              "disagreement": None, "approx_kl": [1e-3, 3e-3, 2e-3][i], "clip_frac": 0.0} for i in range(3)]
+    path = _table(tmp_path / "a.json", [(7, [True, False], [True, True])])
+    table = json.load(open(path))
+    table["runs"][0]["curve"] = curve
+    train.write_json(path, table)
+    (row,) = experiments.curves([path], last=2)
+    assert (row["sft"], row["rl"], row["loss_old"]) == (0.5, 1.0, [0.5, 2.5])
+    assert row["sim_success"] == {"peak": 0.4, "at": 2, "last": pytest.approx(0.3)}
+    assert row["reward"] == [-25.0, -15.0] and row["approx_kl"] == [2e-3, 3e-3] and "disagreement" not in row
+    assert "sim success peak 0.40 (2), last 0.30" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        experiments.main(["curves", "--results", str(tmp_path / "nope.json")])
+    assert "no such file" in capsys.readouterr().err
+
+
 def test_bootstrap_interval_resamples_states():
     truth = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 0], [1, 1, 0]], bool)
     assert experiments.bootstrap_ci(experiments.auroc, truth.astype(float), truth) == [1.0, 1.0]
