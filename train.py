@@ -116,7 +116,8 @@ class Config:
     iterations: int = _f(32, "RL iterations (rollout + update; 16 at lr 3e-5 stop short, 64 with the linear schedule "
                          "lose what 32 gain, docs/results.md)", AT_LEAST_1)
     resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
-                     "the expert's final frame as goal)", AT_LEAST_0)
+                     "the expert's final frame as goal; 256 lose to 0 with the simulator as W, docs/results.md)",
+                     AT_LEAST_0)
     goal_image: str = _f("frame", "I_g*: the reset's final expert frame, or (learned world model) model: the world "
                          "model's own prediction of that episode's actions (not better in RL with the U-Net, "
                          "docs/results.md)", one_of("frame", "model"))
