@@ -782,8 +782,8 @@ def curves(paths: list, last: int = 8) -> list:
             if lo := col("loss_old"):
                 row["loss_old"] = [lo[0], lo[-1]]
             if sim := col("sim_success"):
-                row["sim_success"] = {"peak": max(sim), "at": c[int(np.argmax([r["sim_success"] for r in c]))]["iteration"],
-                                      "last": float(np.mean(sim[-last:]))}
+                best = max((r for r in c if r.get("sim_success") is not None), key=lambda r: r["sim_success"])
+                row["sim_success"] = {"peak": best["sim_success"], "at": best["iteration"], "last": float(np.mean(sim[-last:]))}
             if dis := col("disagreement"):
                 row["disagreement"] = [dis[0], max(dis), float(np.mean(dis[-last:]))]
             if rew := col("reward"):
