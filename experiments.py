@@ -779,29 +779,26 @@ def curves(paths: list, last: int = 8) -> list:
                 return [r[k] for r in c if r.get(k) is not None]
 
             row = {"run": run["run"], **{arm: float(np.mean(run["eval"][arm]["outcomes"])) for arm in ("sft", "rl")}}
+            text = [f"{row['run']:40s} sft {row['sft']:6.1%}  rl {row['rl']:6.1%}"]
             if lo := col("loss_old"):
                 row["loss_old"] = [lo[0], lo[-1]]
-            if sim := col("sim_success"):
-                best = max((r for r in c if r.get("sim_success") is not None), key=lambda r: r["sim_success"])
-                row["sim_success"] = {"peak": best["sim_success"], "at": best["iteration"], "last": float(np.mean(sim[-last:]))}
+                text.append(f"loss_old {lo[0]:.2f} -> {lo[-1]:.2f}")
+            if sim := [r for r in c if r.get("sim_success") is not None]:
+                best = max(sim, key=lambda r: r["sim_success"])
+                row["sim_success"] = {"peak": best["sim_success"], "at": best["iteration"],
+                                      "last": float(np.mean([r["sim_success"] for r in sim[-last:]]))}
+                text.append("sim success peak {peak:.2f} ({at}), last {last:.2f}".format(**row["sim_success"]))
             if dis := col("disagreement"):
                 row["disagreement"] = [dis[0], max(dis), float(np.mean(dis[-last:]))]
+                text.append("disagreement {:.0f} -> {:.0f} -> {:.0f}".format(*row["disagreement"]))
             if rew := col("reward"):
                 row["reward"] = [float(np.mean(rew[:last])), float(np.mean(rew[-last:]))]
+                text.append("reward {:.0f} -> {:.0f}".format(*row["reward"]))
             for k in ("approx_kl", "clip_frac"):
                 if v := col(k):
                     row[k] = [float(np.median(v)), max(v)]
+                    text.append(f"{k} median {row[k][0]:.2g} max {row[k][1]:.2g}")
             rows.append(row)
-            text = [f"{row['run']:40s} sft {row['sft']:6.1%}  rl {row['rl']:6.1%}"]
-            if "loss_old" in row:
-                text.append("loss_old {:.2f} -> {:.2f}".format(*row["loss_old"]))
-            if "sim_success" in row:
-                text.append("sim success peak {peak:.2f} ({at}), last {last:.2f}".format(**row["sim_success"]))
-            if "disagreement" in row:
-                text.append("disagreement {:.0f} -> {:.0f} -> {:.0f}".format(*row["disagreement"]))
-            if "reward" in row:
-                text.append("reward {:.0f} -> {:.0f}".format(*row["reward"]))
-            text += [f"{k} median {row[k][0]:.2g} max {row[k][1]:.2g}" for k in ("approx_kl", "clip_frac") if k in row]
             print("  ".join(text), flush=True)
     return rows
 
