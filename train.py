@@ -41,6 +41,13 @@ from world_model import ActionConditionedWorldModel, WMConfig
 
 DEMO_SEED, PLAY_SEED, RESET_SEED, POLICY_SEED, EVAL_SEED = 0, 100_000, 200_000, 300_000, 1_000_000
 
+# --objective: (the CFM losses the ratio comes from, the surrogate). The paper's FPO is one ratio per
+# chunk, clipped; FPO++ makes two changes at once, and "probes" and "spo" make each alone.
+OBJECTIVES = {"fpo": (fpo.action_cfm_loss, fpo.clipped_objective),
+              "fpo++": (fpo.probe_cfm_losses, fpo.aspo_objective),
+              "probes": (fpo.probe_cfm_losses, fpo.clipped_objective),
+              "spo": (fpo.action_cfm_loss, fpo.aspo_objective)}
+
 
 class RunError(ValueError):
     """A bad flag, run directory or stage file: the CLI prints it as a usage error."""
@@ -131,8 +138,9 @@ class Config:
                        "the paper: the update pulls toward the better members and never pushes away from the worse)",
                        one_of("both", "positive"))
     objective: str = _f("fpo", "the update's objective: fpo (the paper's: one ratio per chunk, clipped) or fpo++ (one "
-                        "ratio per probe, clipped where A > 0 and SPO's pull-back where A < 0; not in the paper)",
-                        one_of("fpo", "fpo++"))
+                        "ratio per probe, clipped where A > 0 and SPO's pull-back where A < 0; not in the paper); "
+                        "FPO++'s two changes apart: probes (one ratio per probe, clipped) or spo (one ratio per chunk, "
+                        "SPO's pull-back where A < 0)", one_of(*OBJECTIVES))
     probes: int = _f(4, "Q: FPO time-noise probes per chunk", AT_LEAST_1)
     clip_eps: float = _f(0.2, "FPO clip epsilon", (lambda v: 0 < v < 1, "in (0, 1)"))
     epochs: int = _f(2, "E: passes over the stored chunks per iteration", AT_LEAST_1)
@@ -405,7 +413,7 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
                max_loss_old: float = math.inf) -> dict:
     """Alg. 1 lines 12-18: E epochs of minibatch updates of theta_a with `eq:clipped_fpo`, the
     ratio `eq:action_fpo_ratio` from the stored probes, L_old fixed from before the update
-    (``objective="fpo++"``: ``fpo.aspo_objective`` on one ratio per probe). If L_old's mean exceeds
+    (``objective``: a key of ``OBJECTIVES``). If L_old's mean exceeds
     ``max_loss_old`` nothing is updated and the result says ``stopped``. A
     non-finite loss or gradient stops the update before the step that would use it; a ``target_kl``
     > 0 ends it before the first minibatch (after the first) whose approx KL exceeds it. Several
@@ -416,8 +424,7 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
     tau, eps, Q = roll.probe_tau, roll.probe_eps, roll.probe_tau.shape[1]
     cache = trunk_cache(wam, z, tau, eps, roll.cond) if reuse_trunk else None
 
-    cfm, surrogate = ((fpo.probe_cfm_losses, fpo.aspo_objective) if objective == "fpo++"
-                      else (fpo.action_cfm_loss, fpo.clipped_objective))
+    cfm, surrogate = OBJECTIVES[objective]
 
     def loss(rows):
         cond = roll.cond[rows].repeat(Q)

@@ -127,6 +127,26 @@ def test_target_kl_ends_the_update_at_the_first_minibatch_past_it():
     assert all(torch.equal(x, y) for x, y in zip(runs[1e9][1], runs[0.0][1]))
 
 
+def test_fpo_plus_plus_changes_apart_pair_each_ratio_with_each_surrogate():
+    # SPO's pull-back acts only where A < 0: with the negative advantages set to zero "probes" must
+    # update as "fpo++" and "spo" as "fpo"; with both signs the per-probe and the per-chunk pairs differ.
+    cfg = MICRO.resolved()
+    runs = {}
+    for sign in ("positive", "both"):
+        for objective in train.OBJECTIVES:
+            wam, wm = micro_models(cfg)
+            wam.freeze_video()
+            opt = torch.optim.AdamW(wam.action_parameters(), lr=1e-3)
+            row, _ = train.rl_iteration(replace(cfg, objective=objective, adv_sign=sign), wam, wm, micro_resets(),
+                                        opt, 0)
+            runs[sign, objective] = (row["objective"], [p.detach().clone() for p in wam.action_parameters()])
+    for clipped, aspo in (("probes", "fpo++"), ("fpo", "spo")):  # the same ratios, the two surrogates
+        (ja, pa), (jb, pb) = runs["positive", clipped], runs["positive", aspo]
+        assert ja == pytest.approx(jb, rel=1e-6) and all(torch.allclose(x, y, atol=1e-7) for x, y in zip(pa, pb))
+        assert runs["both", clipped][0] != pytest.approx(runs["both", aspo][0], rel=1e-4)
+    assert runs["both", "probes"][0] != pytest.approx(runs["both", "fpo"][0], rel=1e-4)  # the same surrogate
+
+
 def test_a_critic_of_itself_leaves_the_update_unchanged(tmp_path):
     cfg = MICRO.resolved()
     results = []
