@@ -193,15 +193,16 @@ class Chunks:
         return {"video": self.frames[fr].float(), "actions": self.actions[ac],
                 "instructions": [self.instructions[e] for e in self.index["ep"][idx]]}
 
-    def wm_batch(self, idx, cfg: WMConfig) -> dict:
-        """History + current frame, pose history and future poses, and the next T_w frames."""
-        r = self.rate
-        frames = self._rows(idx, range(-cfg.history_frames, 1), 0, lambda T: T, "f0")
-        target = self._rows(idx, range(1, cfg.frames + 1), 0, lambda T: T, "f0")
-        t_p = self.index["t"][idx] * r
-        ph = torch.as_tensor(self.index["p0"][idx][:, None] + np.clip(t_p[:, None] + np.arange(1 - cfg.history_poses, 1), 0, None))
-        pf = torch.as_tensor(self.index["p0"][idx][:, None] + np.minimum(
-            t_p[:, None] + np.arange(1, cfg.future_poses + 1), (self.index["T"][idx] * r)[:, None]))
+    def wm_batch(self, idx, cfg: WMConfig, offset: int = 0) -> dict:
+        """History + current frame, pose history and future poses, and the next T_w frames, from
+        ``offset`` control steps after each example's t (``rollout_loss``'s later calls); past an
+        episode's end its last frame and pose hold."""
+        r, ix = self.rate, self.index
+        frames = self._rows(idx, range(offset - cfg.history_frames, offset + 1), 0, lambda T: T, "f0")
+        target = self._rows(idx, range(offset + 1, offset + cfg.frames + 1), 0, lambda T: T, "f0")
+        t_p, end = ((ix["t"][idx] + offset) * r)[:, None], (ix["T"][idx] * r)[:, None]
+        ph = torch.as_tensor(ix["p0"][idx][:, None] + np.clip(t_p + np.arange(1 - cfg.history_poses, 1), 0, end))
+        pf = torch.as_tensor(ix["p0"][idx][:, None] + np.minimum(t_p + np.arange(1, cfg.future_poses + 1), end))
         return {"images": self.frames[frames].float(), "poses_history": self.poses[ph], "poses_future": self.poses[pf],
                 "target": self.frames[target].float()}
 

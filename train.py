@@ -117,6 +117,9 @@ class Config:
     wm_steps: int = _f(5000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
+    wm_unroll: int = _f(1, "world-model calls per training example: each after the first sees the model's own "
+                        "prediction of the one before as its frames, as in a rollout (the pushforward trick; "
+                        "regression only; not in the paper; 1: every call sees recorded frames)", AT_LEAST_1)
     # RL (Alg. 1): the paper's values, except where a help says why not (measured with the simulator as W)
     rl_seed: int = _f(0, "RL's own seed (reset draws, rollout and FPO noise) beside --seed: runs that differ only "
                       "in it repeat RL from the same SFT model and world model (0: RL seeded by --seed alone)", AT_LEAST_0)
@@ -190,6 +193,8 @@ class Config:
             _bad(f"lam_{'goal' if cfg.reward == 'goal' else 'traj'}", 0.0, f"> 0 for --reward {cfg.reward}")
         if cfg.goal_image == "model" and cfg.world_model == "sim":
             _bad("goal_image", "model", "frame with --world-model sim (no learned model to imagine the goal)")
+        if cfg.wm_unroll > 1 and cfg.wm_sample_steps:
+            _bad("wm_unroll", cfg.wm_unroll, "1 with --wm-sample-steps > 0 (a generative model is not unrolled)")
         cfg.device = str(parallel.device(cfg.device) or _bad(
             "device", cfg.device, "auto, cpu, or cuda / cuda:N where torch sees that CUDA device"))
         try:  # the models' own checks (patch, heads), before any work
@@ -384,8 +389,9 @@ def train_world_model(cfg: Config, train_eps, val_eps, log: Log) -> ActionCondit
     model.set_pose_stats(tr.poses)
     model.to(cfg.device)
     path, wcfg = os.path.join(cfg.out, "world_model.pt"), model.config
-    fit("world_model", model, lambda idx, g: model.loss(tr.wm_batch(idx, wcfg), g),
-        lambda idx, g: model.loss(va.wm_batch(idx, wcfg), g), len(tr), len(va),
+    calls = lambda data, idx: [data.wm_batch(idx, wcfg, k * wcfg.frames) for k in range(cfg.wm_unroll)]  # noqa: E731
+    fit("world_model", model, lambda idx, g: model.rollout_loss(calls(tr, idx), g),
+        lambda idx, g: model.rollout_loss(calls(va, idx), g), len(tr), len(va),
         cfg.wm_steps, cfg.wm_batch, cfg.wm_lr, cfg.val_every, path, cfg.wm_seed, log, {"task": cfg.task})
     return load_model(path, ActionConditionedWorldModel, cfg.device).freeze()
 
@@ -625,7 +631,8 @@ STAGES = {
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_arch", "wm_patch", "wm_width",
-                                       "wm_depth", "wm_steps", "wm_batch", "wm_lr", "val_every"), ("demos", "play", "policy")),
+                                       "wm_depth", "wm_steps", "wm_batch", "wm_lr", "wm_unroll", "val_every"),
+                    ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
                      "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",
                      "rl_lr_schedule", "iterations", "max_grad_norm", "max_log_ratio", "target_kl", "stop_cfm_growth",

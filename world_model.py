@@ -308,6 +308,10 @@ class ActionConditionedWorldModel(nn.Module):
         ``batch`` also holds ``images``, ``poses_history``, ``poses_future`` as for ``predict``. A
         generative model predicts the clean frames from z_tau = tau x + (1 - tau) eps, tau ~ U(0, 1)
         (the flow-matching loss in x-prediction form, drawn with ``generator``)."""
+        return self._loss(batch, generator)[0]
+
+    def _loss(self, batch: dict, generator=None) -> tuple:
+        """(``loss``, the normalised predicted frames)."""
         target = self._normalise(batch["target"])
         want = (len(target), self.config.frames, len(self.config.cameras), 3, self.config.image_size, self.config.image_size)
         if target.shape != want:
@@ -322,4 +326,25 @@ class ActionConditionedWorldModel(nn.Module):
         # learning a sharp static table and a vanishing arm.
         change = (target - self._frames(batch["images"])[:, -1:]).abs().mean(-3, keepdim=True)
         w = 1.0 + CHANGE_WEIGHT * change
-        return (w * (pred - target).pow(2)).mean() / w.mean()
+        return (w * (pred - target).pow(2)).mean() / w.mean(), pred
+
+    def rollout_loss(self, batches: list, generator=None) -> torch.Tensor:
+        """The mean ``loss`` of consecutive calls on the same clips (``batches[k]``: the k-th next
+        T_w frames, as ``Chunks.wm_batch(idx, cfg, k * frames)`` gives them), each call after the
+        first seeing as its history and current frames the model's own prediction of the call
+        before, detached, as a closed-loop rollout feeds them (the pushforward trick): the model
+        learns from the inputs its own errors make, without backpropagating through time (not in the
+        paper). One batch is ``loss``. A generative model's training prediction is no sample of the future, so it is
+        not unrolled."""
+        if self.config.generative and len(batches) > 1:
+            raise ValueError("rollout_loss unrolls a regression world model only (a generative one's training "
+                             "prediction is not a sample of the future)")
+        total, context = 0.0, None
+        for batch in batches:
+            if context is not None:
+                batch = {**batch, "images": context}
+            loss, pred = self._loss(batch, generator)
+            total = total + loss
+            frames = torch.cat([self.resize(batch["images"]), (pred.detach() + 1.0) * 127.5], 1)
+            context = frames[:, -(1 + self.config.history_frames):]
+        return total / len(batches)

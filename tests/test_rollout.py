@@ -244,6 +244,13 @@ def test_chunks_index_frames_actions_and_poses():
     assert torch.allclose(w["poses_future"][1, :4], torch.as_tensor(stream[21:25], dtype=torch.float32))
     assert torch.allclose(w["poses_future"][1, 4:], torch.as_tensor(stream[24], dtype=torch.float32).expand(12, 7))
     assert torch.allclose(w["poses_history"][0], torch.as_tensor(stream[0], dtype=torch.float32).expand(4, 7))
+    # A later call of the same clips (rollout_loss) is the example `offset` steps on; past the end all holds.
+    later, direct = data.wm_batch(idx[:1], wm, 8), data.wm_batch(np.array([8]), wm)
+    assert all(torch.equal(later[k], direct[k]) for k in direct)
+    end, stream1 = data.wm_batch(idx[3:], wm, 8), rollout.episode_poses(eps[1], 10, 20)
+    assert end["images"][0, :, 0, 0, 0, 0].tolist() == [9, 9] and end["target"][0, :, 0, 0, 0, 0].tolist() == [9] * 8
+    for key in ("poses_history", "poses_future"):
+        assert torch.allclose(end[key][0], torch.as_tensor(stream1[-1], dtype=torch.float32).expand_as(end[key][0]))
 
 
 def test_model_goals_are_the_world_models_own_prediction_of_the_episode():

@@ -219,6 +219,23 @@ def test_bad_flags_are_clear_errors(capsys):
     assert "no such file" in capsys.readouterr().err
 
 
+def test_an_unrolled_world_model_is_chosen_on_its_unrolled_loss_and_kept_apart(tmp_path):
+    cfg = replace(MICRO, out=str(tmp_path), wm_unroll=2).resolved()
+    eps = [fake_episode(20, s) for s in range(5)]
+    model = train.train_world_model(cfg, eps[:4], eps[4:], train.Log(cfg.out))
+    va, rng = rollout.Chunks(eps[4:], cfg.wam_config(), model.config), np.random.default_rng(0)
+    val_idx = [rng.integers(0, len(va), cfg.wm_batch) for _ in range(8)]  # fit's fixed validation batches
+    with torch.no_grad():
+        unrolled = np.mean([model.rollout_loss([va.wm_batch(i, model.config, k * 8) for k in range(2)]).item()
+                            for i in val_idx])
+        one_call = np.mean([model.loss(va.wm_batch(i, model.config)).item() for i in val_idx])
+    saved = train.read_checkpoint(str(tmp_path / "world_model.pt"), ActionConditionedWorldModel)["val_loss"]
+    assert saved == pytest.approx(unrolled, rel=1e-5) and abs(saved - one_call) > 1e-3
+    assert train.stage_key(cfg, "rl")["wm_unroll"] == 2  # never reused for a run that asks for 1
+    with pytest.raises(ValueError, match="--wm-unroll must be 1 with --wm-sample-steps"):
+        replace(MICRO, wm_unroll=2, wm_sample_steps=2).resolved()
+
+
 def test_wilson_interval():
     lo, hi = train.wilson(11, 50)
     assert lo == pytest.approx(0.1275, abs=1e-3) and hi == pytest.approx(0.3524, abs=1e-3)

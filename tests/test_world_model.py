@@ -68,6 +68,34 @@ def test_one_training_step_lowers_the_loss(arch):
     assert model.loss(batch).item() < loss.item()
 
 
+def test_rollout_loss_feeds_each_call_the_models_own_detached_prediction():
+    frames, ph, pf = inputs(B=3)
+    g = torch.Generator().manual_seed(4)
+    batches = [dict(images=frames, poses_history=ph, poses_future=pf[:, :16], target=torch.rand(3, 8, 2, 3, 16, 16, generator=g) * 255),
+               dict(images=torch.rand(3, 2, 2, 3, 16, 16, generator=g) * 255, poses_history=torch.randn(3, 4, 7, generator=g),
+                    poses_future=torch.randn(3, 16, 7, generator=g), target=torch.rand(3, 8, 2, 3, 16, 16, generator=g) * 255)]
+
+    def grads(loss_fn):
+        model = trained_a_little()
+        loss = loss_fn(model)
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+    def by_hand(model):
+        with torch.no_grad():
+            own = model.predict(frames, ph, pf)[:, -2:]  # the last prediction is the next current frame
+        assert (own - batches[1]["images"]).abs().max() > 1.0
+        return (model.loss(batches[0]) + model.loss({**batches[1], "images": own})) / 2
+
+    (loss, g_unrolled), (want, g_want) = grads(lambda m: m.rollout_loss(batches)), grads(by_hand)
+    assert torch.allclose(loss, want, atol=1e-6) and all(torch.allclose(a, b, atol=1e-6) for a, b in zip(g_unrolled, g_want))
+    teacher_forced = (trained_a_little().loss(batches[0]) + trained_a_little().loss(batches[1])) / 2
+    assert (loss - teacher_forced).abs() > 1e-4
+    assert torch.equal(trained_a_little().rollout_loss(batches[:1]), trained_a_little().loss(batches[0]))
+    with pytest.raises(ValueError, match="regression"):
+        ActionConditionedWorldModel(WMConfig(image_size=16, patch=8, width=32, depth=1, heads=2, generative=True)).rollout_loss(batches)
+
+
 def test_rotation_6d_is_the_matrix_columns():
     rv = torch.tensor([[0.0, 0.0, torch.pi / 2], [0.0, 0.0, 0.0]])
     six = _rotvec_to_6d(rv)
