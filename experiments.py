@@ -220,39 +220,49 @@ def held_out_resets(task: str, count: int, first_seed: int, image_size: int, cam
 # ------------------------------------------------------------------------------------ world-model fidelity
 
 
-def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: int = 64, changed: float = 8.0) -> dict:
+def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: int = 64, changed: float = 8.0,
+               calls: int = 1) -> dict:
     """PSNR of the world model's predicted frames on held-out clips, against copying the last frame:
     over all pixels, and over the pixels the clip changes (any channel by more than ``changed``
-    levels from the last observed frame), where the static background cannot hide the difference."""
-    se = dict(model=0.0, copy=0.0, model_changed=0.0, copy_changed=0.0)
-    n = n_changed = 0
+    levels from the last observed frame), where the static background cannot hide the difference.
+    With ``calls`` > 1 the model goes on to predict the clip's next (calls - 1) x T_w frames, each
+    call from its own prediction before (as in a rollout), and ``later_calls`` scores each later
+    call likewise, against the frame observed before the first call."""
+    se = np.zeros((calls, 4))  # per call: model, copy, model where changed, copy where changed
+    n, n_changed = np.zeros(calls), np.zeros(calls)
     g = torch.Generator().manual_seed(0)  # a generative world model's sampling noise
     with torch.no_grad():
         for s in range(0, len(data), batch):
-            b = data.wm_batch(np.arange(s, min(s + batch, len(data))), model.config)
-            pred = model.predict(b["images"], b["poses_history"], b["poses_future"], g).cpu()
-            copy = b["images"][:, -1:]
-            moving = ((b["target"] - copy).abs() > changed).any(-3, keepdim=True).expand_as(b["target"])
-            for name, guess in (("model", pred), ("copy", copy)):
-                err = (guess - b["target"]).pow(2)
-                se[name] += err.sum().item()
-                se[f"{name}_changed"] += err[moving].sum().item()
-            n += b["target"].numel()
-            n_changed += int(moving.sum())
+            idx, images = np.arange(s, min(s + batch, len(data))), None
+            for k in range(calls):
+                b = data.wm_batch(idx, model.config, k * model.config.frames)
+                images = b["images"] if images is None else images
+                copy = b["images"][:, -1:] if k == 0 else copy
+                pred = model.predict(images, b["poses_history"], b["poses_future"], g).cpu()
+                images = model.next_frames(images, pred).cpu()
+                moving = ((b["target"] - copy).abs() > changed).any(-3, keepdim=True).expand_as(b["target"])
+                for j, guess in enumerate((pred, copy)):
+                    err = (guess - b["target"]).pow(2)
+                    se[k, j] += err.sum().item()
+                    se[k, 2 + j] += err[moving].sum().item()
+                n[k] += b["target"].numel()
+                n_changed[k] += int(moving.sum())
 
     def to_psnr(e, count):
         return None if count == 0 else math.inf if e == 0 else 10 * math.log10(255.0**2 * count / e)
 
-    return {"psnr_model": to_psnr(se["model"], n), "psnr_copy_last": to_psnr(se["copy"], n),
-            "psnr_model_changed": to_psnr(se["model_changed"], n_changed),
-            "psnr_copy_last_changed": to_psnr(se["copy_changed"], n_changed),
-            "changed_fraction": n_changed / n, "clips": len(data)}
+    out = [{"psnr_model": to_psnr(se[k, 0], n[k]), "psnr_copy_last": to_psnr(se[k, 1], n[k]),
+            "psnr_model_changed": to_psnr(se[k, 2], n_changed[k]),
+            "psnr_copy_last_changed": to_psnr(se[k, 3], n_changed[k]), "changed_fraction": float(n_changed[k] / n[k])}
+           for k in range(calls)]
+    return {**out[0], "clips": len(data), **({"later_calls": out[1:]} if calls > 1 else {})}
 
 
 def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int | None = None,
              rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None) -> dict:
     """How far a run's world model tracks the simulator (``fidelity.json``): PSNR on the clips of
-    the held-out play episodes against copying the last frame, and on rollouts of the run's SFT
+    the held-out play episodes against copying the last frame (and over the run's N chunks, each
+    call from the model's own prediction before, ``psnr_table``'s ``later_calls``), and on rollouts of the run's SFT
     policy and of an RL policy (``rl_policy``, default the run's ``rl.pt``) from held-out states
     the success classifier on the predicted final frames and each reward term against the truth
     (the simulator executing the same actions), each AUROC with a 95% interval over reset states
@@ -273,13 +283,15 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
         wm.config.sample_steps = sample_steps
     def held_out_psnr(source):  # the clips of the held-out play episodes of run ``source``
         play_val = train.split(ur5.load_episodes(os.path.join(source, "play.npz")))[1]
-        return psnr_table(wm, rollout.Chunks(play_val, cfg.wam_config(), wm.config))
+        return psnr_table(wm, rollout.Chunks(play_val, cfg.wam_config(), wm.config), calls=cfg.chunks)
 
     res = held_out_psnr(run)
     db = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731  (None: no pixel changed)
     print(f"world model PSNR on {res['clips']} held-out play clips {db(res['psnr_model'])} dB vs copy-last-frame "
           f"{db(res['psnr_copy_last'])} dB; on the {res['changed_fraction']:.1%} of pixels that change "
-          f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB", flush=True)
+          f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB; calls 2..{cfg.chunks} from "
+          "its own predictions, where pixels change: " + ", ".join(
+              f"{db(c['psnr_model_changed'])} vs {db(c['psnr_copy_last_changed'])}" for c in res.get("later_calls", [])), flush=True)
     if clips_from:
         c = res["common_clips"] = {"run": clips_from, **held_out_psnr(clips_from)}
         print(f"world model PSNR on the {c['clips']} held-out play clips of {clips_from}: on the changing pixels "

@@ -248,9 +248,8 @@ class WorldModelHistory:
         return self.world_model.predict(self.frames, self.poses, future, noise=noise), future
 
     def advance(self, video: torch.Tensor, future_poses: torch.Tensor) -> None:
-        cfg = self.world_model.config
-        self.frames = torch.cat([self.frames, self.world_model.resize(video)], 1)[:, -(1 + cfg.history_frames):]
-        self.poses = torch.cat([self.poses, future_poses], 1)[:, -cfg.history_poses:]
+        self.frames = self.world_model.next_frames(self.frames, video)
+        self.poses = torch.cat([self.poses, future_poses], 1)[:, -self.world_model.config.history_poses:]
 
 
 class SimulatorWorldModel:

@@ -345,6 +345,10 @@ class ActionConditionedWorldModel(nn.Module):
                 batch = {**batch, "images": context}
             loss, pred = self._loss(batch, generator)
             total = total + loss
-            frames = torch.cat([self.resize(batch["images"]), (pred.detach() + 1.0) * 127.5], 1)
-            context = frames[:, -(1 + self.config.history_frames):]
+            context = self.next_frames(batch["images"], (pred.detach() + 1.0) * 127.5)
         return total / len(batches)
+
+    def next_frames(self, frames, video) -> torch.Tensor:
+        """The history + current frames ``[B, 1 + history_frames, V, 3, S, S]`` on [0, 255] once
+        ``video [B, T, V, 3, H, W]`` has followed ``frames``: the last 1 + history_frames of both."""
+        return torch.cat([self.resize(frames), self.resize(video)], 1)[:, -(1 + self.config.history_frames):]

@@ -30,6 +30,21 @@ def test_psnr_table_against_the_copy_baseline():
     assert res["changed_fraction"] == 0 and res["psnr_model_changed"] is None
 
 
+def test_later_calls_feed_the_model_its_own_prediction():
+    eps = [fake_episode(30, s) for s in range(2)]
+    for ep in eps:
+        ep["images"] = ep["images"] * 8  # each frame 8 levels above the last
+    wm = ActionConditionedWorldModel(train.Config(latent_size=16).wm_config())  # copies its current frame
+    res = experiments.psnr_table(wm, rollout.Chunks(eps, WAMConfig(), WMConfig(image_size=16)), calls=3)
+    first, *later = [res] + res["later_calls"]
+    assert len(later) == 2 and "later_calls" not in experiments.psnr_table(wm, rollout.Chunks(eps, WAMConfig(), wm.config))
+    # Fed its own copies, the model holds the frame seen before the first call: the copy baseline,
+    # further from the truth with every call (fed the recorded frames it would not be).
+    for r in (first, *later):
+        assert r["psnr_model"] == pytest.approx(r["psnr_copy_last"])
+    assert first["psnr_model"] > later[0]["psnr_model"] > later[1]["psnr_model"]
+
+
 @pytest.fixture(scope="module")
 def micro_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("micro")
@@ -64,7 +79,9 @@ def test_fidelity_and_gap_pictures(micro_run, tmp_path):
     res = experiments.world_models([micro_run], str(tmp_path / "wm.json"), groups=2, group_size=2,
                                    clips_from=micro_run, critic=micro_run)["models"][micro_run]
     assert res["clips"] > 0 and res["psnr_model"] > 0 and res["train_s"] > 0
-    keys = ("psnr_model", "psnr_copy_last", "psnr_model_changed", "psnr_copy_last_changed", "changed_fraction", "clips")
+    keys = ("psnr_model", "psnr_copy_last", "psnr_model_changed", "psnr_copy_last_changed", "changed_fraction", "clips",
+            "later_calls")
+    assert len(res["later_calls"]) == MICRO.chunks - 1  # the rollout's N calls
     assert res["common_clips"] == {"run": micro_run, **{k: res[k] for k in keys}}  # the same clips: the same numbers
     assert json.load(open(os.path.join(micro_run, "fidelity.json"))) == json.loads(json.dumps(res))
     for policy in ("sft", "rl"):
@@ -82,7 +99,7 @@ def test_fidelity_refuses_a_critic_of_another_layout_before_any_work(micro_run, 
     flow = copy.deepcopy(wm)
     flow.config = replace(flow.config, generative=True)
     monkeypatch.setattr(experiments, "load_run", lambda r: (cfg, wm if r == micro_run else flow, rest))
-    monkeypatch.setattr(experiments, "psnr_table", lambda *a: pytest.fail("PSNR measured before the critic was checked"))
+    monkeypatch.setattr(experiments, "psnr_table", lambda *a, **k: pytest.fail("PSNR measured before the critic was checked"))
     with pytest.raises(ValueError, match="cannot be .* critic"):
         experiments.fidelity(micro_run, critic="runs/flow")
 
