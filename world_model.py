@@ -334,8 +334,8 @@ class ActionConditionedWorldModel(nn.Module):
         first seeing as its history and current frames the model's own prediction of the call
         before, detached, as a closed-loop rollout feeds them (the pushforward trick): the model
         learns from the inputs its own errors make, without backpropagating through time (not in the
-        paper). One batch is ``loss``. A generative model's training prediction is no sample of the future, so it is
-        not unrolled."""
+        paper). One batch is ``loss``. A generative model's training prediction is no sample of the
+        future, so it is not unrolled."""
         if self.config.generative and len(batches) > 1:
             raise ValueError("rollout_loss unrolls a regression world model only (a generative one's training "
                              "prediction is not a sample of the future)")
