@@ -235,6 +235,10 @@ class ActionConditionedWorldModel(nn.Module):
     def _normalise(self, video) -> torch.Tensor:
         return self.resize(video) / 127.5 - 1.0
 
+    @staticmethod
+    def _pixels(x) -> torch.Tensor:  # the inverse of _normalise, back on [0, 255]
+        return (x + 1.0) * 127.5
+
     def _frames(self, frames) -> torch.Tensor:
         cfg = self.config
         want = (1 + cfg.history_frames, len(cfg.cameras), 3)
@@ -290,7 +294,7 @@ class ActionConditionedWorldModel(nn.Module):
         model ignores both."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.training):
             if not self.config.generative:
-                return (self._forward(images, poses_history, poses_future) + 1.0) * 127.5
+                return self._pixels(self._forward(images, poses_history, poses_future))
             B, cfg = len(images), self.config
             shape = (B, cfg.frames, len(cfg.cameras), 3, cfg.image_size, cfg.image_size)
             noise = (torch.randn(B, self.noise_dim, generator=generator) if noise is None else noise).to(self.device)
@@ -300,7 +304,7 @@ class ActionConditionedWorldModel(nn.Module):
                 return (x0 - z) / (1.0 - tau[:, None]).clamp_min(0.05)
 
             z = unipc.unipc_sample(velocity, noise, unipc.time_grid(cfg.sample_steps))
-            return (z.reshape(shape).clamp(-1.0, 1.0) + 1.0) * 127.5
+            return self._pixels(z.reshape(shape).clamp(-1.0, 1.0))
 
     def loss(self, batch: dict, generator=None) -> torch.Tensor:
         """Squared error of the predicted frames against ``batch["target"] [B, T_w, V, 3, S, S]`` on
@@ -345,7 +349,7 @@ class ActionConditionedWorldModel(nn.Module):
                 batch = {**batch, "images": context}
             loss, pred = self._loss(batch, generator)
             total = total + loss
-            context = self.next_frames(batch["images"], (pred.detach() + 1.0) * 127.5)
+            context = self.next_frames(batch["images"], self._pixels(pred.detach()))
         return total / len(batches)
 
     def next_frames(self, frames, video) -> torch.Tensor:
