@@ -262,9 +262,9 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
              rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None) -> dict:
     """How far a run's world model tracks the simulator (``fidelity.json``): PSNR on the clips of
     the held-out play episodes against copying the last frame (and over the run's N chunks, each
-    call from the model's own prediction before, ``psnr_table``'s ``later_calls``), and on rollouts of the run's SFT
-    policy and of an RL policy (``rl_policy``, default the run's ``rl.pt``) from held-out states
-    the success classifier on the predicted final frames and each reward term against the truth
+    call from the model's own prediction before, ``psnr_table``'s ``later_calls``), and on
+    rollouts of the run's SFT policy and of an RL policy (``rl_policy``, default the run's
+    ``rl.pt``) from held-out states the success classifier on the predicted final frames and each reward term against the truth
     (the simulator executing the same actions), each AUROC with a 95% interval over reset states
     (``bootstrap_ci``) and the per-rollout data behind it, plus the wall time it took to train.
     ``sample_steps`` overrides a generative model's UniPC steps. ``clips_from`` (a run of the same
@@ -290,8 +290,9 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     print(f"world model PSNR on {res['clips']} held-out play clips {db(res['psnr_model'])} dB vs copy-last-frame "
           f"{db(res['psnr_copy_last'])} dB; on the {res['changed_fraction']:.1%} of pixels that change "
           f"{db(res['psnr_model_changed'])} vs {db(res['psnr_copy_last_changed'])} dB; calls 2..{cfg.chunks} from "
-          "its own predictions, where pixels change: " + ", ".join(
-              f"{db(c['psnr_model_changed'])} vs {db(c['psnr_copy_last_changed'])}" for c in res.get("later_calls", [])), flush=True)
+          "its own predictions, where pixels change: " + ", ".join(f"{db(c['psnr_model_changed'])} vs "
+                                                                   f"{db(c['psnr_copy_last_changed'])}"
+                                                                   for c in res.get("later_calls", [])), flush=True)
     if clips_from:
         c = res["common_clips"] = {"run": clips_from, **held_out_psnr(clips_from)}
         print(f"world model PSNR on the {c['clips']} held-out play clips of {clips_from}: on the changing pixels "
