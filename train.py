@@ -160,6 +160,9 @@ class Config:
                                 (lambda v: v == 0 or v > 1, "0 or > 1"))
     target_kl: float = _f(0.0, "stop an iteration's FPO minibatch steps at the first whose approx KL to the rollout "
                           "policy exceeds this (cleanrl's target_kl; not in the paper; 0: never)", NON_NEGATIVE)
+    lam_demo: float = _f(0.0, "weight of the action head's CFM loss on a minibatch of training demonstrations, added to "
+                         "every FPO step: it holds the policy near the data the world model was trained on (PPO-ptx's "
+                         "pretraining term; not in the paper; 0: none)", NON_NEGATIVE)
     world_model: str = _f("learned", "the world model of RL: learned (the paper's), or sim: the simulator itself as "
                           "a perfect world model (an oracle)", one_of("learned", "sim"))
     critic: str = _f("", "other world_model.pt files, comma-separated (e.g. other --wm-seed's): each chunk's reward "
@@ -416,13 +419,15 @@ def trunk_cache(wam: WorldActionModel, z, tau, eps, cond: Condition, batch: int 
 def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, opt, *, epochs: int,
                minibatch: int, clip_eps: float, max_grad_norm: float, max_log_ratio: float, generator,
                reuse_trunk: bool = True, target_kl: float = 0.0, objective: str = "fpo",
-               max_loss_old: float = math.inf) -> dict:
+               max_loss_old: float = math.inf, demo_loss=None, lam_demo: float = 0.0) -> dict:
     """Alg. 1 lines 12-18: E epochs of minibatch updates of theta_a with `eq:clipped_fpo`, the
     ratio `eq:action_fpo_ratio` from the stored probes, L_old fixed from before the update
     (``objective``: a key of ``OBJECTIVES``). If L_old's mean exceeds
     ``max_loss_old`` nothing is updated and the result says ``stopped``. A
     non-finite loss or gradient stops the update before the step that would use it; a ``target_kl``
-    > 0 ends it before the first minibatch (after the first) whose approx KL exceeds it. Several
+    > 0 ends it before the first minibatch (after the first) whose approx KL exceeds it.
+    ``demo_loss()``: this process's share of the demonstration anchor's loss, added to every step
+    at weight ``lam_demo`` (``--lam-demo``). Several
     processes (parallel.py) draw minibatches over all their chunks, each computes the objective's
     share of its own rows, and the gradients are summed: all take one process's step."""
     z = roll.z.reshape(-1, wam.dim)
@@ -448,10 +453,15 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
         for batch in torch.randperm(n_all, generator=generator).split(minibatch):
             rows = batch[(batch >= lo) & (batch < lo + len(z))] - lo
             opt.zero_grad(set_to_none=True)
-            rho = torch.ones((0, *loss_old.shape[1:]))
+            rho, step_loss = torch.ones((0, *loss_old.shape[1:])), torch.zeros(())
             if len(rows):
                 rho = fpo.fpo_ratio(loss_old[rows], loss(rows), max_log_ratio)
-                (-surrogate(rho, adv[rows], clip_eps) * (len(rows) / len(batch))).backward()
+                step_loss = -surrogate(rho, adv[rows], clip_eps) * (len(rows) / len(batch))
+            if demo_loss is not None:
+                demo = demo_loss()
+                step_loss = step_loss + lam_demo * demo
+            if step_loss.requires_grad:
+                step_loss.backward()
             parallel.sum_gradients(params)
             rho, adv_b = (torch.cat(x) for x in zip(*parallel.gather([(rho.detach(), adv[rows])])))  # all rows
             diag = fpo.fpo_diagnostics(rho, adv_b, clip_eps)  # over all rows: every process stops alike
@@ -463,7 +473,8 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
                 raise FloatingPointError(f"FPO epoch {epoch + 1}: objective {J.item()}, gradient norm "
                                          f"{grad_norm.item()}; the update stops before using them")
             opt.step()
-            diags.append({**diag, "objective": J.item(), "grad_norm": grad_norm.item()})
+            diags.append({**diag, "objective": J.item(), "grad_norm": grad_norm.item(),
+                          **({} if demo_loss is None else {"demo_loss": parallel.total(demo.detach()).item()})})
         if far:
             break
     out = {k: float(np.mean([d[k] for d in diags])) for k in diags[0]}
@@ -473,11 +484,12 @@ def fpo_update(wam: WorldActionModel, roll: rollout.Rollout, adv: torch.Tensor, 
 
 
 def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reuse_trunk: bool = True,
-                 on_rollout=None, critics: tuple = (), max_loss_old: float = math.inf):
+                 on_rollout=None, critics: tuple = (), max_loss_old: float = math.inf, demos=None):
     """One pass of Alg. 1; everything random is seeded by (seed, rl_seed, iteration), so a resumed run
     repeats the uninterrupted one. ``on_rollout(roll, resets)`` may add metrics (the experiments'
-    model-space success); ``max_loss_old``: see ``fpo_update``. Returns (metrics, rollout). With
-    several processes (parallel.py) each rolls out its block of the groups; the metrics are over all."""
+    model-space success); ``max_loss_old``: see ``fpo_update``; ``demos``: the training
+    demonstrations' ``rollout.Chunks``, which ``cfg.lam_demo`` > 0 needs. Returns (metrics, rollout).
+    With several processes (parallel.py) each rolls out its block of the groups; the metrics are over all."""
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it + (cfg.rl_seed << 40))
     pick = np.random.default_rng([cfg.seed, it, cfg.rl_seed]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
     chosen, t0 = [resets[i] for i in pick], time.time()
@@ -495,7 +507,8 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     stats = fpo_update(wam, roll, adv.reshape(-1), opt, epochs=cfg.epochs, minibatch=cfg.minibatch,
                        clip_eps=cfg.clip_eps, max_grad_norm=cfg.max_grad_norm, max_log_ratio=cfg.max_log_ratio,
                        generator=g, reuse_trunk=reuse_trunk, target_kl=cfg.target_kl,
-                       objective=cfg.objective, max_loss_old=max_loss_old)
+                       objective=cfg.objective, max_loss_old=max_loss_old,
+                       demo_loss=demo_anchor(cfg, wam, demos, it), lam_demo=cfg.lam_demo)
     t2 = time.time()
     acts, adv = parallel.cat(roll.actions), parallel.cat(adv)
     extra = {"motion": (acts[..., 1:, :6] - acts[..., :-1, :6]).abs().sum(-1).mean().item()}
@@ -508,11 +521,31 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
             "lr": opt.param_groups[0]["lr"], **stats, **extra, "rollout_s": t1 - t0, "update_s": t2 - t1}, roll
 
 
-def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log: Log, resume: bool, on_rollout=None):
+def demo_anchor(cfg: Config, wam: WorldActionModel, demos, it: int):
+    """``--lam-demo``'s loss as ``fpo_update`` calls it, or None: SFT's action term on a fresh draw of
+    this process's share of ``cfg.minibatch`` demonstration chunks, scaled so that the processes' sum
+    is the mean over the minibatch. Seeded by (seed, rl_seed, iteration, process), apart from FPO's
+    generator, so that ``--lam-demo 0`` repeats the runs made before it existed."""
+    if not cfg.lam_demo:
+        return None
+    if demos is None:
+        raise ValueError("--lam-demo > 0 needs the training demonstrations (rl_iteration's demos)")
+    g = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, it, cfg.rl_seed, parallel.rank()]).integers(2**62)))
+    n, times = len(parallel.share(cfg.minibatch)), wam.video_times()
+    return lambda: wam.sft_loss(demos.wam_batch(torch.randint(len(demos), (n,), generator=g).numpy(), times),
+                                generator=g, video=False) * (n / cfg.minibatch)
+
+
+def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log: Log, resume: bool, on_rollout=None,
+             demo_eps=None):
     """Alg. 1 for ``cfg.iterations`` iterations; an atomic checkpoint after each, ``resume``
     continues from it if it was made with the same settings. ``cfg.stop_cfm_growth`` ends RL early
     (the checkpoint keeps the policy before the stopping iteration and says so: a resume does not
-    go on). ``on_rollout``: see ``rl_iteration``."""
+    go on). ``on_rollout``: see ``rl_iteration``; ``demo_eps``: the training demonstrations, for
+    ``cfg.lam_demo``."""
+    if cfg.lam_demo and not demo_eps:
+        raise ValueError("--lam-demo > 0 needs the training demonstrations (rl_stage's demo_eps)")
+    demos = rollout.Chunks(demo_eps, wam.config, cfg.wm_config()) if cfg.lam_demo else None
     wam.freeze_video()
     critics = tuple(load_model(p, ActionConditionedWorldModel, cfg.device).freeze() for p in cfg.critics)
     opt = torch.optim.AdamW(wam.action_parameters(), lr=cfg.rl_lr, weight_decay=0.0)
@@ -527,7 +560,7 @@ def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log:
     start = time.time()
     for it in range(first, first if stopped else cfg.iterations):
         row, _ = rl_iteration(cfg, wam, world_model, resets, opt, it, on_rollout=on_rollout, critics=critics,
-                              max_loss_old=limit)
+                              max_loss_old=limit, demos=demos)
         log("rl", **row)
         if stopped := row.get("stopped", False):
             print(f"[rl] iter {it + 1:3d}/{cfg.iterations}  loss_old {row['loss_old']:.3f} > {limit:.3f} "
@@ -538,6 +571,7 @@ def rl_stage(cfg: Config, wam: WorldActionModel, world_model, resets: list, log:
             break
         extra = "".join(f"  {k.replace('_', ' ')} {row[k]:.2f}" for k in ("sim_success", "model_success", "disagreement") if k in row)
         extra += f"  steps {row['fpo_steps']}" if cfg.target_kl else ""
+        extra += f"  demo loss {row['demo_loss']:.3f}" if cfg.lam_demo else ""
         print(f"[rl] iter {it + 1:3d}/{cfg.iterations}  reward {row['reward']:9.1f} (traj {row['r_traj']:8.1f}, goal "
               f"{row['r_goal']:8.1f})  ratio [{row['ratio_min']:.3f}, {row['ratio_max']:.3f}]  clip {row['clip_frac']:.3f}"
               f"  kl {row['approx_kl']:.2e}  loss_old {row['loss_old']:.3f}  rollout {row['rollout_s']:.1f}s "
@@ -636,7 +670,7 @@ STAGES = {
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
                      "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",
                      "rl_lr_schedule", "iterations", "max_grad_norm", "max_log_ratio", "target_kl", "stop_cfm_growth",
-                     "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"),
+                     "lam_demo", "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"),
            ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file
@@ -804,7 +838,7 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
         goals = rollout.model_goals(wm, reset_eps, wam.config.control_hz, torch.Generator().manual_seed(cfg.wm_seed))
         resets = [replace(r, goal=g) for r, g in zip(resets, goals)]
     rl_wam = stage("rl", "rl", lambda: rl_stage(cfg, load_model(sft_path, WorldActionModel, cfg.device), wm, resets,
-                                               log, resume))
+                                               log, resume, demo_eps=train_eps))
     results = {}
     for name, model in (("sft", wam), ("rl", rl_wam)):
         results[name] = stage(f"eval {name}", None, lambda model=model: evaluate(

@@ -418,10 +418,11 @@ class WorldActionModel(nn.Module):
         video, actions = self.decode(z)
         return z, video, actions
 
-    def sft_loss(self, batch: dict, generator=None) -> torch.Tensor:
+    def sft_loss(self, batch: dict, generator=None, video: bool = True) -> torch.Tensor:
         """Joint conditional flow matching on M (SFT): the mean squared velocity error over the
         future-video coordinates plus that over the valid action coordinates (each stream averaged
-        on its own, so 56 action numbers are not drowned by thousands of pixels).
+        on its own, so 56 action numbers are not drowned by thousands of pixels); ``video=False``:
+        the action term alone (RL's demonstration anchor, which trains only the action head).
         ``batch``: ``video [B, 1 + H_v, V, 3, H, W]`` on [0, 255], ``actions [B, H_a, 7]``,
         ``instructions`` (B strings)."""
         z = self.encode(batch["video"], batch["actions"])
@@ -435,5 +436,5 @@ class WorldActionModel(nn.Module):
         video_coords = self.mask & ~self.action_mask
         # The video term weighted by (1 - tau)^2 is the error of the predicted clean frames.
         w = (1.0 - tau[:, None]).clamp_min(X_PRED_MIN_SIGMA) ** 2
-        video_loss = (w * err[:, video_coords]).mean() if self.n_fut else 0.0
+        video_loss = (w * err[:, video_coords]).mean() if self.n_fut and video else 0.0
         return video_loss + err[:, self.action_mask].mean()

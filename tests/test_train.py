@@ -147,6 +147,40 @@ def test_fpo_plus_plus_changes_apart_pair_each_ratio_with_each_surrogate():
     assert runs["both", "probes"][0] != pytest.approx(runs["both", "fpo"][0], rel=1e-4)  # the same surrogate
 
 
+def test_demo_anchor_pulls_the_action_head_toward_the_demonstrations():
+    # With a large weight the anchor outweighs FPO: the action term of SFT's loss on the demonstrations
+    # falls over one iteration; at weight 0 the demonstrations change nothing, bit for bit.
+    cfg = MICRO.resolved()
+    demo_eps = [fake_episode(12, s) for s in range(3)]
+    demos = rollout.Chunks(demo_eps, cfg.wam_config(), cfg.wm_config())
+
+    def demo_loss(wam):
+        with torch.no_grad():
+            batch = demos.wam_batch(np.arange(len(demos)), wam.video_times())
+            return wam.sft_loss(batch, torch.Generator().manual_seed(5), video=False).item()
+
+    runs = {}
+    for lam, given in ((0.0, None), (0.0, demos), (100.0, demos)):
+        wam, wm = micro_models(cfg)
+        wam.freeze_video()
+        before = demo_loss(wam)
+        opt = torch.optim.AdamW(wam.action_parameters(), lr=1e-3)
+        row, _ = train.rl_iteration(replace(cfg, lam_demo=lam), wam, wm, micro_resets(), opt, 0, demos=given)
+        runs[lam, given is None] = (row, [p.detach().clone() for p in wam.action_parameters()], before, demo_loss(wam))
+    (a, pa, _, _), (b, pb, _, _) = runs[0.0, True], runs[0.0, False]
+    assert "demo_loss" not in a and all(torch.equal(x, y) for x, y in zip(pa, pb))
+    row, _, before, after = runs[100.0, False]
+    assert np.isfinite(row["demo_loss"]) and after < 0.8 * before
+
+
+def test_demo_anchor_without_demonstrations_is_refused_before_any_work(tmp_path):
+    cfg = replace(MICRO, out=str(tmp_path), lam_demo=1.0).resolved()
+    wam, wm = micro_models(cfg)
+    with pytest.raises(ValueError, match="lam-demo"):
+        train.rl_stage(cfg, wam, wm, micro_resets(), train.Log(cfg.out), resume=False)
+    assert not os.path.exists(os.path.join(cfg.out, "rl.pt"))
+
+
 def test_a_critic_of_itself_leaves_the_update_unchanged(tmp_path):
     cfg = MICRO.resolved()
     results = []
