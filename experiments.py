@@ -165,6 +165,12 @@ def model_success(clf: SuccessClassifier, roll: rollout.Rollout, resets: list) -
 # ------------------------------------------------------------------------------------ the truth, which the paper lacked
 
 
+def chunk_progress(label: str, total: int):
+    """``rollout.cross_model_rollout``'s ``on_chunk`` for a long batched rollout: a line per chunk."""
+    start = time.time()
+    return lambda n: print(f"   {label}: chunk {n}/{total} in the world model, {train._eta(start, n, total)}", flush=True)
+
+
 def sim_outcomes(task: str, resets: list, actions: torch.Tensor, image_size: int = 64) -> np.ndarray:
     """Execute each rollout's action chunks ``[B, G, N, H_a, 7]`` open loop in UR5Sim from its
     reset's seed; success ``[B, G]`` if ``success()`` holds at any control step."""
@@ -303,9 +309,11 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     for policy, path in (("sft", os.path.join(run, "sft.pt")), ("rl", rl_policy or os.path.join(run, "rl.pt"))):
         wam = train.load_model(path, WorldActionModel, cfg.device).eval()
         print(f"   {policy}: {groups} states x {group_size} rollouts of {path} in the world model, then in the simulator "
-              "for the truth ...", flush=True)  # minutes each on a CPU
+              "for the truth ...", flush=True)
         roll = rollout.cross_model_rollout(wam, wm, resets, group_size, cfg.chunks, generator=torch.Generator().manual_seed(3),
-                                           num_steps=cfg.unipc_steps, shift=cfg.shift, critics=critics)
+                                           num_steps=cfg.unipc_steps, shift=cfg.shift, critics=critics,
+                                           on_chunk=chunk_progress(policy, cfg.chunks))
+        print(f"   {policy}: executing the {groups * group_size} rollouts' actions in the simulator ...", flush=True)
         truth = sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size)
         prob = model_success(clf, roll, resets).numpy()
         terms = rank_terms(roll, truth, cfg)
@@ -626,7 +634,8 @@ def q4(run: str, groups: int = 8, group_size: int = 16, policy: str = "rl.pt") -
     out, panels = {}, []
     for name, resets in splits.items():
         roll = rollout.cross_model_rollout(wam, wm, resets, group_size, cfg.chunks, generator=torch.Generator().manual_seed(1),
-                                           num_steps=cfg.unipc_steps, shift=cfg.shift, lam_traj=lam_traj, lam_goal=lam_goal)
+                                           num_steps=cfg.unipc_steps, shift=cfg.shift, lam_traj=lam_traj, lam_goal=lam_goal,
+                                           on_chunk=chunk_progress(f"[q4] {name}", cfg.chunks))
         score = roll.rewards.sum(-1).flatten().cpu().numpy()
         prob = model_success(clf, roll, resets).flatten().numpy()
         truth = sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size).flatten()
@@ -695,7 +704,8 @@ def reward_truth(run: str, groups: int = 16, group_size: int = 16, chunks: int |
            "lam_goal": cfg.lam_goal, "gamma": cfg.gamma}
     for name, world in (("sim", oracle), ("learned", wm)):
         roll = rollout.cross_model_rollout(wam, world, resets, group_size, N, generator=torch.Generator().manual_seed(2),
-                                           num_steps=cfg.unipc_steps, shift=cfg.shift)
+                                           num_steps=cfg.unipc_steps, shift=cfg.shift,
+                                           on_chunk=chunk_progress(f"[reward] {name}", N))
         truth = (roll.sim_success.numpy() if roll.sim_success is not None
                  else sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size))
         variants = {name: roll}

@@ -335,7 +335,7 @@ def consequence_start(wam, world_model) -> int:
 def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: int, *, generator=None,
                         num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT, num_probes: int = 4,
                         lam_traj: float = 1.0, lam_goal: float = 1.0, part: range | None = None,
-                        critics: tuple = (), lam_unc: float = 0.0) -> Rollout:
+                        critics: tuple = (), lam_unc: float = 0.0, on_chunk=None) -> Rollout:
     """Alg. 1 lines 2-10 for B = len(resets) groups of G = ``group_size`` members sharing each reset
     (`eq:shared-reset`), N = ``num_chunks`` chunks: sample (V^C, a, z) with UniPC, predict
     V^W = W(o, T_a(a)), reward, and continue from o' = Ext_obs(V^W) (`eq:model-transition`).
@@ -346,7 +346,9 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
 
     ``critics``: other (deterministic) world models with W's frames and history; each chunk's
     reward loses ``lam_unc`` times their ``reward.disagreement`` with V^W, predicted from W's
-    history (``disagreement [B, G, N]`` in the result). Not in the paper."""
+    history (``disagreement [B, G, N]`` in the result). Not in the paper.
+
+    ``on_chunk(n)``, if given, is called after each of the N chunks (progress output of long rollouts)."""
     if not resets or group_size < 1 or num_chunks < 1:
         raise ValueError("need at least one reset, group_size >= 1 and num_chunks >= 1")
     if critics and (isinstance(world_model, SimulatorWorldModel) or not all(
@@ -377,6 +379,8 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
             out[k].append(v)
         obs = ext_obs(video_w)  # V^W, never V^C, becomes the next observation
         history.advance(video_w, future_poses)
+        if on_chunk is not None:
+            on_chunk(len(out["z"]))
     r_traj = torch.stack(out["r_traj"], 1).reshape(B, G, N)
     r_goal = reward.goal_reward(video_w[:, -1], goal).reshape(B, G)
     rewards = reward.combined_reward(r_traj, r_goal, lam_traj, lam_goal)

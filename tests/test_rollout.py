@@ -93,8 +93,9 @@ def test_rollout_shapes_determinism_and_batching():
     calls = []
     sample = wam.sample_latent
     wam.sample_latent = lambda cond, *a, **k: calls.append(len(cond)) or sample(cond, *a, **k)
-    r = rollout.cross_model_rollout(wam, wm, resets(), 3, 2, generator=torch.Generator().manual_seed(0), num_steps=2)
-    assert calls == [6, 6]  # one batched WAM call per chunk for all B * G members
+    r = rollout.cross_model_rollout(wam, wm, resets(), 3, 2, generator=torch.Generator().manual_seed(0), num_steps=2,
+                                    on_chunk=lambda n: calls.append(f"chunk {n}"))
+    assert calls == [6, "chunk 1", 6, "chunk 2"]  # one batched WAM call per chunk for all B * G members
     assert r.z.shape == (2, 3, 2, wam.dim) and r.actions.shape == (2, 3, 2, 8, 7)
     assert r.video_c.shape == (2, 3, 2, 5, 2, 3, 16, 16) and r.video_w.shape == (2, 3, 2, 8, 2, 3, 16, 16)
     assert r.rewards.shape == r.r_traj.shape == (2, 3, 2) and r.r_goal.shape == (2, 3)
