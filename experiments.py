@@ -741,7 +741,8 @@ def gather(runs: list, out: str) -> dict:
                                                                             "sim_success", "disagreement", "clip_frac",
                                                                             "approx_kl", "fpo_steps", "loss_old")}
                                               for i in sorted(last)],
-                     "eval": {arm: {k: r[k] for k in ("first_seed", "outcomes", "control_steps")} for arm, r in evals.items()}})
+                     "eval": {arm: {k: r[k] for k in ("first_seed", "outcomes", "control_steps", "end_states") if k in r}
+                              for arm, r in evals.items()}})
         e = rows[-1]["eval"]
         sims = [c["sim_success"] for c in rows[-1]["curve"] if c["sim_success"] is not None]
         print(f"{run:40s} {json.dumps(rows[-1]['settings']):60s} sft {np.mean(e['sft']['outcomes']):6.1%}  rl "
@@ -753,6 +754,50 @@ def gather(runs: list, out: str) -> dict:
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     train.write_json(out, {"runs": rows, "pooled": pool})
     return {"runs": rows, "pooled": pool}
+
+
+LAPTOP_ENDINGS = ("success", "shut, base moved", "open, base in place", "open, base moved")
+
+
+def laptop_ending(state: dict) -> str:
+    """Which of ``success()``'s two tests an episode's end state (``UR5Sim.success_parts``) passes:
+    one of ``LAPTOP_ENDINGS``."""
+    shut, still = state["lid_shut"], state["base_in_place"]
+    return LAPTOP_ENDINGS[0 if shut and still else 1 if shut else 2 if still else 3]
+
+
+def endings(arms: dict, episodes: int, out: str) -> dict:
+    """How the laptop's episodes end, arm by arm (``arms``: name -> checkpoints, e.g. one per
+    training seed): each checkpoint evaluated on its run's held-out seeds with its run's sampling
+    seed (``train.evaluate``, so a run's own sft.pt and rl.pt repeat its summary.json), each
+    episode's end state sorted by ``laptop_ending``, and the shares pooled over an arm's checkpoints."""
+    res = {"episodes": episodes, "arms": {}}
+    for name, paths in arms.items():
+        per = {}
+        for path in paths:
+            run = os.path.dirname(path)
+            cfg = run_settings(run)
+            if cfg["task"] != "laptop":
+                raise ValueError(f"{path}: a {cfg['task']} run; endings tells the laptop's failures apart")
+            print(f"[endings] {name}: {path}, {episodes} held-out episodes ...", flush=True)
+            wam = train.load_model(path, WorldActionModel, cfg["device"])
+            e = train.evaluate(wam, cfg["task"], episodes, cfg["eval_first_seed"], seed=cfg["seed"],
+                               unipc_steps=cfg["unipc_steps"], shift=cfg["shift"])
+            arm = os.path.splitext(os.path.basename(path))[0]
+            summary = json.load(open(os.path.join(run, "summary.json")))["eval"].get(arm, {}) \
+                if os.path.isfile(os.path.join(run, "summary.json")) else {}
+            per[path] = {"outcomes": e["outcomes"], "end_states": e["end_states"],
+                         "endings": [laptop_ending(s) for s in e["end_states"]],
+                         "same_as_summary": summary.get("outcomes") == e["outcomes"] if summary else None}
+        ends = [k for r in per.values() for k in r["endings"]]
+        res["arms"][name] = {"checkpoints": per, "shares": {k: ends.count(k) / len(ends) for k in LAPTOP_ENDINGS}}
+    print(f"{'arm':28s}" + "".join(f"{k:>22s}" for k in LAPTOP_ENDINGS) + "  repeats summary.json")
+    for name, a in res["arms"].items():
+        same = [r["same_as_summary"] for r in a["checkpoints"].values()]
+        print(f"{name:28s}" + "".join(f"{a['shares'][k]:22.1%}" for k in LAPTOP_ENDINGS) + f"  {same}")
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    train.write_json(out, res)
+    return res
 
 
 def mcnemar_exact(b: int, c: int) -> float:
@@ -1068,6 +1113,7 @@ COMMANDS = {
     "gap": "imagined / world-model / simulator strips of held-out episodes (pictures/*.png)",
     "bench": "speed measured side by side in one run (bench.json)",
     "curve": "a run's RL replayed with the true success of every iteration's rollouts (truth_curve.json)",
+    "endings": "how the laptop's episodes end (lid shut, base moved), arm by arm, from re-evaluated checkpoints",
     "processes": "1 process x 2 threads against 2 processes x 1 thread (torchrun) on the same short run",
 }
 
@@ -1146,6 +1192,29 @@ def main(argv=None):
             return curves(a.results, a.last)
         except (ValueError, KeyError, TypeError) as err:
             p.error(f"not a gather table: {err}")
+    if cmd == "endings":
+        p = argparse.ArgumentParser(prog="experiments.py endings", description=COMMANDS[cmd] + ": each failure told "
+                                    "apart by which of the two tests of success (lid below 3 degrees, base within "
+                                    "2 cm of its reset) it fails")
+        p.add_argument("--arm", nargs="+", action="append", required=True, metavar=("NAME", "CHECKPOINT"),
+                       help="a name and its checkpoints (e.g. one per training seed: DIR/sft.pt or DIR/rl.pt of "
+                            "finished laptop runs); repeat for each arm")
+        p.add_argument("--eval-episodes", type=_positive("--eval-episodes"), default=200,
+                       help="held-out episodes per checkpoint, from each run's first evaluation seed (default 200)")
+        p.add_argument("--out", required=True, help="the JSON file to write (per episode end states)")
+        a = p.parse_args(rest)
+        arms = {}
+        for name, *paths in a.arm:
+            if not paths or name in arms:
+                p.error(f"--arm {name}: give a new name and at least one checkpoint")
+            for path in paths:
+                if not (os.path.isfile(path) and os.path.isfile(os.path.join(os.path.dirname(path), "config.json"))):
+                    p.error(f"--arm {name}: {path!r} is not a checkpoint in a run directory")
+            arms[name] = paths
+        try:
+            return endings(arms, a.eval_episodes, a.out)
+        except ValueError as err:
+            p.error(str(err))
     if cmd == "processes":
         p = argparse.ArgumentParser(prog="experiments.py processes", description=COMMANDS[cmd] + ": the full run's "
                                     "models and RL settings, " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in

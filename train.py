@@ -601,7 +601,8 @@ def evaluate(wam: WorldActionModel, task: str, episodes: int, first_seed: int, *
     """Closed-loop success of a WAM in UR5Sim on seeds first_seed .. first_seed + episodes - 1.
 
     Each chunk is sampled for all running episodes at once and executed row by row; an episode
-    ends at the first control step where ``success()`` holds, or at the task's time limit. Time is
+    ends at the first control step where ``success()`` holds, or at the task's time limit; its
+    ``end_states`` entry is what ``success()`` tested then (``UR5Sim.success_parts``). Time is
     simulated seconds (control steps / control_hz). Several processes (parallel.py) each run a
     block of the seeds with their own sampling noise (rank 0's is one process's)."""
     wam.eval()
@@ -626,14 +627,16 @@ def evaluate(wam: WorldActionModel, task: str, episodes: int, first_seed: int, *
                     if envs[i].success():
                         done[i] = True
                         break
-        results += [(done[i], steps[i], steps[i] / envs[i].control_hz, seeds[i]) for i in range(len(seeds))]
+        results += [(done[i], steps[i], steps[i] / envs[i].control_hz, seeds[i], envs[i].success_parts())
+                    for i in range(len(seeds))]
         print(f"  eval episodes {len(results)}/{len(mine)}  {_eta(start, len(results), len(mine))}", flush=True)
     results = parallel.gather(results)
     ok = [r for r in results if r[0]]
     s = len(ok)
     out = {"success_rate": s / episodes, "successes": s, "episodes": episodes, "ci95": wilson(s, episodes),
            "first_seed": first_seed, "sampling_seed": seed, "successful_seeds": [r[3] for r in ok],
-           "outcomes": [r[0] for r in results], "control_steps": [r[1] if r[0] else None for r in results]}
+           "outcomes": [r[0] for r in results], "control_steps": [r[1] if r[0] else None for r in results],
+           "end_states": [r[4] for r in results]}
     for name, col in (("time_s", 2), ("control_steps", 1)):
         vals = [r[col] for r in ok]
         out[f"mean_{name}"] = float(np.mean(vals)) if vals else None

@@ -352,6 +352,10 @@ class UR5Sim:
     def success(self) -> bool:
         return bool(self._task.success(self))
 
+    def success_parts(self) -> dict:
+        """The quantities ``success()`` tests (floats and ints), to tell one failure from another."""
+        return self._task.success_parts(self)
+
     def expert_chunk(self, horizon: int = CHUNK) -> np.ndarray:
         """The scripted expert's next ``[horizon, 7]`` chunk from the current state (privileged)."""
         if not isinstance(horizon, (int, np.integer)) or horizon < 1:
@@ -780,6 +784,9 @@ class _Task:
     def success(self, sim: UR5Sim) -> bool:
         raise NotImplementedError
 
+    def success_parts(self, sim: UR5Sim) -> dict:
+        raise NotImplementedError
+
     def expert(self, sim: UR5Sim) -> tuple[np.ndarray, np.ndarray, float]:
         raise NotImplementedError
 
@@ -823,9 +830,18 @@ class _Laptop(_Task):
     def lid_angle(self, sim) -> float:
         return sim.joint_qpos("lid")
 
+    def moved(self, sim) -> float:
+        """How far (m) the base has slid from where the reset put it."""
+        return float(np.linalg.norm(sim.body_pos("laptop")[:2] - self.start))
+
     def success(self, sim):
-        moved = np.linalg.norm(sim.body_pos("laptop")[:2] - self.start)
-        return self.lid_angle(sim) < self.SHUT and moved <= 0.02
+        parts = self.success_parts(sim)
+        return parts["lid_shut"] and parts["base_in_place"]
+
+    def success_parts(self, sim):
+        lid, moved = self.lid_angle(sim), self.moved(sim)
+        return {"lid_shut": bool(lid < self.SHUT), "base_in_place": bool(moved <= 0.02),
+                "lid_deg": float(np.degrees(lid)), "base_moved_cm": 100 * moved}
 
     def _arc(self, phi, gap):
         """Pinch points ``[n, 3]`` in the laptop frame touching the lid's outer face at RADIUS when
@@ -953,9 +969,13 @@ class _Duck(_Task):
         return bool(np.all(np.abs(rel[:2]) < self.INNER) and rel[2] < self.WALL)
 
     def success(self, sim):
-        others = [c for c in self.COLORS if c != self.color]
-        return (self._in_basket(sim, self.color) and not sim.touching(f"duck_{self.color}")
-                and not any(self._in_basket(sim, c) for c in others))
+        parts = self.success_parts(sim)
+        return bool(parts["target_in_basket"] and not parts["target_touched"] and not parts["others_in_basket"])
+
+    def success_parts(self, sim):
+        return {"target_in_basket": int(self._in_basket(sim, self.color)),
+                "target_touched": int(sim.touching(f"duck_{self.color}")),
+                "others_in_basket": sum(int(self._in_basket(sim, c)) for c in self.COLORS if c != self.color)}
 
     def expert(self, sim):
         duck, tip, yaw = sim.body_pos(f"duck_{self.color}"), sim.tip(), sim.grip_yaw(0.0)
@@ -1058,7 +1078,10 @@ class _PushT(_Task):
         return "push the T to the target"
 
     def success(self, sim):
-        return self.coverage(self.pose(sim)) >= 0.95
+        return self.success_parts(sim)["coverage"] >= 0.95
+
+    def success_parts(self, sim):
+        return {"coverage": float(self.coverage(self.pose(sim)))}
 
     def _contacts(self):
         """Push points on the T's outline (its frame) with their outward normals: every <= 2 cm along
@@ -1200,8 +1223,12 @@ class _Cup(_Task):
         return bool(upright and np.linalg.norm((inner - outer)[:2]) < 0.01 and 0 < inner[2] - outer[2] < 0.02)
 
     def success(self, sim):
-        return (all(self._nested(sim, i) for i in range(1, len(self.RADII)))
-                and not any(sim.touching(f"cup_{i}") for i in range(len(self.RADII))))
+        parts = self.success_parts(sim)
+        return parts["nested"] == len(self.RADII) - 1 and not parts["touched"]
+
+    def success_parts(self, sim):
+        return {"nested": sum(int(self._nested(sim, i)) for i in range(1, len(self.RADII))),
+                "touched": sum(int(sim.touching(f"cup_{i}")) for i in range(len(self.RADII)))}
 
     def expert(self, sim):
         tip, yaw = sim.tip(), sim.grip_yaw(0.0)

@@ -223,6 +223,23 @@ def test_reward_truth_ranks_each_term_against_the_simulator(micro_run):
             assert np.isnan(r[term]["auroc_pooled"]) or 0 <= r[term]["auroc_pooled"] <= 1
 
 
+def test_laptop_endings_by_hand():
+    cases = {(True, True): "success", (True, False): "shut, base moved", (False, True): "open, base in place",
+             (False, False): "open, base moved"}
+    assert {k: experiments.laptop_ending({"lid_shut": k[0], "base_in_place": k[1]}) for k in cases} == cases
+
+
+def test_endings_repeat_the_runs_evaluation(micro_run, tmp_path):
+    out = str(tmp_path / "endings.json")
+    ckpts = [os.path.join(micro_run, f) for f in ("sft.pt", "rl.pt")]
+    res = experiments.endings({"both": ckpts}, MICRO.eval_episodes, out)
+    per = res["arms"]["both"]["checkpoints"]
+    assert all(per[c]["same_as_summary"] is True for c in ckpts)
+    assert sum(res["arms"]["both"]["shares"].values()) == pytest.approx(1.0)
+    assert [e == "success" for c in ckpts for e in per[c]["endings"]] == [o for c in ckpts for o in per[c]["outcomes"]]
+    assert json.load(open(out))["arms"]["both"]["shares"] == res["arms"]["both"]["shares"]
+
+
 def test_within_group_auroc_ignores_groups_with_one_outcome():
     score = np.array([[0.1, 0.9, 0.5], [3.0, 2.0, 1.0], [1.0, 2.0, 3.0]])
     truth = np.array([[False, True, False], [True, True, True], [True, False, False]])

@@ -180,6 +180,7 @@ def test_expert_chunk_from_a_state_the_expert_did_not_reach(envs):
 def test_laptop_success_needs_the_base_in_place(envs, mujoco):
     env = envs["laptop"]
     env.reset(0)
+    assert 95 <= env.success_parts()["lid_deg"] <= 115 and env.success_parts()["base_moved_cm"] == 0.0
     env.set_joint_qpos("lid", 0.0)
     mujoco.mj_forward(env.model, env.data)
     assert env.success()
@@ -187,6 +188,9 @@ def test_laptop_success_needs_the_base_in_place(envs, mujoco):
     env.data.qpos[base] += 0.03
     mujoco.mj_forward(env.model, env.data)
     assert not env.success()
+    parts = env.success_parts()
+    assert (parts["lid_shut"], parts["base_in_place"]) == (True, False)
+    assert (parts["lid_deg"], parts["base_moved_cm"]) == pytest.approx((0.0, 3.0))
 
 
 def test_duck_success_counts_only_the_named_duck(envs, mujoco):
@@ -202,6 +206,7 @@ def test_duck_success_counts_only_the_named_duck(envs, mujoco):
     assert not env.success()  # the wrong duck
     put("yellow", 0.04)
     assert not env.success()  # the right one, but a wrong one with it
+    assert env.success_parts() == {"target_in_basket": 1, "target_touched": 0, "others_in_basket": 1}
     env.set_free_body("duck_red", [-0.7, 0.3, 0.0], 0.0)
     mujoco.mj_forward(env.model, env.data)
     assert env.success()
@@ -226,9 +231,11 @@ def test_cup_success_is_a_released_nested_column(envs, mujoco):
         env.set_free_body(f"cup_{i}", base + [0, 0, ur5._Cup.BOTTOM * i], 0.0)
     mujoco.mj_forward(env.model, env.data)
     assert env.success()
+    assert env.success_parts() == {"nested": 3, "touched": 0}
     env.set_free_body("cup_3", base + [0.02, 0, 0.012], 0.0)
     mujoco.mj_forward(env.model, env.data)
     assert not env.success()
+    assert env.success_parts()["nested"] == 2
 
 
 def test_targets_are_clamped_to_limits_and_speed_and_counted(envs):
