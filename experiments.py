@@ -174,9 +174,15 @@ def chunk_progress(label: str, total: int):
 def sim_outcomes(task: str, resets: list, actions: torch.Tensor, image_size: int = 64) -> np.ndarray:
     """Execute each rollout's action chunks ``[B, G, N, H_a, 7]`` open loop in UR5Sim from its
     reset's seed; success ``[B, G]`` if ``success()`` holds at any control step."""
+    return sim_endings(task, resets, actions, image_size)[0]
+
+
+def sim_endings(task: str, resets: list, actions: torch.Tensor, image_size: int = 64):
+    """``sim_outcomes`` and each rollout's ``success_parts()`` where it ended (its first success or
+    its last action), rollout by rollout (B * G dicts)."""
     env = ur5.UR5Sim(task, image_size=image_size, cameras=("front",))
     B, G = actions.shape[:2]
-    out = np.zeros((B, G), bool)
+    out, parts = np.zeros((B, G), bool), []
     for b in range(B):
         for i in range(G):
             env.reset(resets[b].seed)
@@ -185,7 +191,8 @@ def sim_outcomes(task: str, resets: list, actions: torch.Tensor, image_size: int
                 if env.success():
                     out[b, i] = True
                     break
-    return out
+            parts.append(env.success_parts())
+    return out, parts
 
 
 def auroc(scores, labels) -> float:
@@ -314,20 +321,29 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
                                            num_steps=cfg.unipc_steps, shift=cfg.shift, critics=critics,
                                            on_chunk=chunk_progress(policy, cfg.chunks))
         print(f"   {policy}: executing the {groups * group_size} rollouts' actions in the simulator ...", flush=True)
-        truth = sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size)
+        truth, ends = sim_endings(cfg.task, resets, roll.actions, cfg.image_size)
         prob = model_success(clf, roll, resets).numpy()
         terms = rank_terms(roll, truth, cfg)
         combined = np.array(terms["combined"]["return"])
         r = res[policy] = {"policy": path, "auroc_classifier_vs_truth": auroc(prob, truth),
                            "auroc_classifier_ci95": bootstrap_ci(auroc, prob, truth),
                            "classifier_success": float((prob > 0.5).mean()), "true_success": float(truth.mean()),
-                           "classifier_prob": prob.tolist(), "truth": truth.tolist(), "reward": terms,
+                           "classifier_prob": prob.tolist(), "truth": truth.tolist(), "truth_ends": ends, "reward": terms,
                            "auroc_reward_ci95": bootstrap_ci(lambda s, y: _within_groups(s, y)[0], combined, truth)}
         print(f"   {policy}: classifier on predicted final frames vs truth AUROC {r['auroc_classifier_vs_truth']:.3f} "
               f"{ci(r['auroc_classifier_ci95'])} (classifier success {r['classifier_success']:.2f}, true "
               f"{r['true_success']:.2f}, {int(truth.sum())} successes); combined reward vs truth AUROC within groups "
               f"{terms['combined']['auroc_within_groups']:.3f} {ci(r['auroc_reward_ci95'])} "
               f"({terms['combined']['groups_with_both']} groups with both outcomes)", flush=True)
+        if cfg.task == "laptop":  # which of the true endings the model's final frames pass for successes
+            called, kinds = (prob > 0.5).ravel(), np.array([laptop_ending(e) for e in ends])
+            groups_of = {k: kinds == k for k in LAPTOP_ENDINGS}
+            groups_of["lid past 115 degrees"] = np.array([e["lid_deg"] > 115 for e in ends])
+            r["classifier_success_by_ending"] = {k: {"share": float(m.mean()), "called_success": float(called[m].mean())
+                                                     if m.any() else None} for k, m in groups_of.items()}
+            print(f"   {policy}: true endings, and how many of each the classifier calls successes: " + "; ".join(
+                f"{k} {v['share']:.0%} ({'-' if v['called_success'] is None else format(v['called_success'], '.0%')})"
+                for k, v in r["classifier_success_by_ending"].items()), flush=True)
         if critics:
             d, wrong = roll.disagreement.mean(-1).cpu().numpy(), (prob > 0.5) != truth
             rl_reward = reward.combined_reward(roll.r_traj, roll.r_goal, *cfg.lambdas)

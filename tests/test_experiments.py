@@ -90,6 +90,10 @@ def test_fidelity_and_gap_pictures(micro_run, tmp_path):
         assert len(res[policy]["auroc_classifier_ci95"]) == len(res[policy]["auroc_reward_ci95"]) == 2
         assert np.array(res[policy]["critic"]["disagreement"]).shape == (2, 2, MICRO.chunks)
         assert res[policy]["critic"]["mean"] == 0.0  # a world model agrees with itself on the same actions
+        ends = res[policy]["truth_ends"]  # one end state per rollout, b-major, agreeing with the truth
+        assert [e["lid_shut"] and e["base_in_place"] for e in ends] == np.ravel(res[policy]["truth"]).tolist()
+        shares = [v["share"] for k, v in res[policy]["classifier_success_by_ending"].items() if k in experiments.LAPTOP_ENDINGS]
+        assert sum(shares) == pytest.approx(1.0)
     paths = experiments.gap(micro_run, "rl.pt", episodes=1)
     assert paths and all(os.path.getsize(p) > 0 and os.path.basename(p).startswith("rl_ep0_chunk") for p in paths)
 
