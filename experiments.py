@@ -585,9 +585,9 @@ def truth_curve(run: str, path: str | None = None) -> dict:
     def on_rollout(roll, resets):
         return {"true_success": float(sim_outcomes(cfg.task, resets, roll.actions, cfg.image_size).mean())}
 
-    train.rl_stage(sub, train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device), wm,
-                   rollout.resets_from(train_eps), train.Log(sub.out), resume=True, on_rollout=on_rollout,
-                   demo_eps=train_eps)
+    wam = train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device)
+    train.rl_stage(sub, wam, wm, train.rl_resets(cfg, train_eps, wm, wam.config.control_hz), train.Log(sub.out),
+                   resume=True, on_rollout=on_rollout, demo_eps=train_eps)
     last = {r["iteration"]: r for r in read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
     out = {"run": run, "curve": [{k: last[i][k] for k in ("iteration", "reward", "r_goal", "motion", "true_success")}
                                  for i in sorted(last)]}
@@ -614,9 +614,9 @@ def q3(run: str, rewards=("combined", "traj", "goal")) -> dict:
     for r in rewards:
         sub = replace(cfg, reward=r, out=os.path.join(run, f"q3_{r}"))
         os.makedirs(sub.out, exist_ok=True)
-        wam = train.rl_stage(sub, train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device), wm,
-                             rollout.resets_from(train_eps), train.Log(sub.out), resume=True, on_rollout=on_rollout,
-                             demo_eps=train_eps)
+        wam = train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device)
+        wam = train.rl_stage(sub, wam, wm, train.rl_resets(cfg, train_eps, wm, wam.config.control_hz),
+                             train.Log(sub.out), resume=True, on_rollout=on_rollout, demo_eps=train_eps)
         last = {row["iteration"]: row for row in read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
         curves[r] = [last[k] for k in sorted(last)]  # a resumed run may repeat an iteration
         finals[r] = train.evaluate(wam, cfg.task, cfg.eval_episodes, cfg.eval_first_seed, seed=cfg.seed,

@@ -766,6 +766,19 @@ def _link(src: str, dst: str) -> None:
         shutil.copy2(src, dst)
 
 
+def rl_resets(cfg: Config, train_eps: list, wm, control_hz: float) -> list:
+    """D_reset as RL draws from it: the training demonstrations' first frames, or ``cfg.resets``
+    fresh simulator states; with ``--goal-image model`` each goal is W's own prediction of the
+    expert's actions from that reset."""
+    reset_eps = train_eps if not cfg.resets else rollout.expert_episodes(cfg.task, cfg.resets, RESET_SEED, cfg.image_size,
+                                                                         cfg.views)
+    resets = rollout.resets_from(reset_eps)
+    if cfg.goal_image == "model":
+        goals = rollout.model_goals(wm, reset_eps, control_hz, torch.Generator().manual_seed(cfg.wm_seed))
+        resets = [replace(r, goal=g) for r, g in zip(resets, goals)]
+    return resets
+
+
 def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: str | None = None) -> dict:
     """Demonstrations, play data, SFT, world model, RL, and the SFT-vs-RL evaluation."""
     cfg = cfg.resolved()
@@ -834,12 +847,7 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
         wm = stage("world model", "world_model", lambda: train_world_model(cfg, train_eps + play_train + policy_train,
                                                                            play_val + policy_val, log),
                    lambda: load_model(wm_path, ActionConditionedWorldModel, cfg.device).freeze())
-    reset_eps = train_eps if not cfg.resets else rollout.expert_episodes(cfg.task, cfg.resets, RESET_SEED, cfg.image_size,
-                                                                         cfg.views)
-    resets = rollout.resets_from(reset_eps)
-    if cfg.goal_image == "model":
-        goals = rollout.model_goals(wm, reset_eps, wam.config.control_hz, torch.Generator().manual_seed(cfg.wm_seed))
-        resets = [replace(r, goal=g) for r, g in zip(resets, goals)]
+    resets = rl_resets(cfg, train_eps, wm, wam.config.control_hz)
     rl_wam = stage("rl", "rl", lambda: rl_stage(cfg, load_model(sft_path, WorldActionModel, cfg.device), wm, resets,
                                                log, resume, demo_eps=train_eps))
     results = {}

@@ -285,3 +285,11 @@ def test_the_truth_curve_replays_the_run(micro_run):
     assert all(r["reward"] == original[r["iteration"]]["reward"] for r in res["curve"])  # the same updates
     assert all(0 <= r["true_success"] <= 1 for r in res["curve"])
     assert json.load(open(os.path.join(micro_run, "truth_curve.json"))) == res
+
+
+def test_the_truth_curve_replays_fresh_resets_and_model_goals(micro_run, tmp_path):
+    out = str(tmp_path / "resets")
+    train.run(replace(MICRO, out=out, resets=3, goal_image="model"), init_from=micro_run)
+    res = experiments.truth_curve(out)
+    original = {r["iteration"]: r for r in experiments.read_metrics(os.path.join(out, "metrics.jsonl"), "rl")}
+    assert [r["reward"] for r in res["curve"]] == [original[r["iteration"]]["reward"] for r in res["curve"]]
