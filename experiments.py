@@ -1309,6 +1309,9 @@ def main(argv=None):
     if cmd == "q1":
         return q1(a.run, a.inits, a.per_init, a.chunks)
     if cmd == "curve":
+        if run_settings(a.run)["world_model"] == "sim":
+            p.error(f"--run {a.run!r}: RL with the simulator as world model; its metrics.jsonl already holds the "
+                    "true success of every iteration (sim_success)")
         return truth_curve(a.run, a.out)
     if cmd == "q4":
         return q4(a.run, a.groups, a.group_size)

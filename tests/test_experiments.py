@@ -293,3 +293,12 @@ def test_the_truth_curve_replays_fresh_resets_and_model_goals(micro_run, tmp_pat
     res = experiments.truth_curve(out)
     original = {r["iteration"]: r for r in experiments.read_metrics(os.path.join(out, "metrics.jsonl"), "rl")}
     assert [r["reward"] for r in res["curve"]] == [original[r["iteration"]]["reward"] for r in res["curve"]]
+
+
+def test_the_truth_curve_refuses_a_simulator_run(tmp_path, capsys):
+    run = tmp_path / "sim"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"world_model": "sim"}))
+    with pytest.raises(SystemExit):
+        experiments.main(["curve", "--run", str(run)])
+    assert "sim_success" in capsys.readouterr().err
