@@ -353,7 +353,10 @@ class UR5Sim:
         return bool(self._task.success(self))
 
     def success_parts(self) -> dict:
-        """The quantities ``success()`` tests (floats and ints), to tell one failure from another."""
+        """The quantities ``success()`` tests (bools, ints and floats), to tell one failure from
+        another. ``success()`` itself stops at the first test that fails (it runs every control
+        step; the duck's and cup's contact tests cost more than the rest), so this is for episode
+        ends, not for every step."""
         return self._task.success_parts(self)
 
     def expert_chunk(self, horizon: int = CHUNK) -> np.ndarray:
@@ -801,6 +804,7 @@ class _Laptop(_Task):
     DEPTH, WIDTH, BASE_H, LID_T = 0.22, 0.30, 0.02, 0.008
     RADIUS = 0.20  # where along the lid the expert pushes (m from the hinge)
     SHUT = np.radians(3.0)
+    SLIP = 0.02  # m the base may slide from its reset and the episode still count
     SWEEP = 1.0  # rad/s of lid angle while pushing
     Z_SAFE = 0.32  # m: above the highest point the lid reaches, for moving over it
 
@@ -835,12 +839,11 @@ class _Laptop(_Task):
         return float(np.linalg.norm(sim.body_pos("laptop")[:2] - self.start))
 
     def success(self, sim):
-        parts = self.success_parts(sim)
-        return parts["lid_shut"] and parts["base_in_place"]
+        return self.lid_angle(sim) < self.SHUT and self.moved(sim) <= self.SLIP
 
     def success_parts(self, sim):
         lid, moved = self.lid_angle(sim), self.moved(sim)
-        return {"lid_shut": bool(lid < self.SHUT), "base_in_place": bool(moved <= 0.02),
+        return {"lid_shut": bool(lid < self.SHUT), "base_in_place": bool(moved <= self.SLIP),
                 "lid_deg": float(np.degrees(lid)), "base_moved_cm": 100 * moved}
 
     def _arc(self, phi, gap):
@@ -969,8 +972,9 @@ class _Duck(_Task):
         return bool(np.all(np.abs(rel[:2]) < self.INNER) and rel[2] < self.WALL)
 
     def success(self, sim):
-        parts = self.success_parts(sim)
-        return bool(parts["target_in_basket"] and not parts["target_touched"] and not parts["others_in_basket"])
+        others = [c for c in self.COLORS if c != self.color]
+        return (self._in_basket(sim, self.color) and not sim.touching(f"duck_{self.color}")
+                and not any(self._in_basket(sim, c) for c in others))
 
     def success_parts(self, sim):
         return {"target_in_basket": int(self._in_basket(sim, self.color)),
@@ -1223,8 +1227,8 @@ class _Cup(_Task):
         return bool(upright and np.linalg.norm((inner - outer)[:2]) < 0.01 and 0 < inner[2] - outer[2] < 0.02)
 
     def success(self, sim):
-        parts = self.success_parts(sim)
-        return parts["nested"] == len(self.RADII) - 1 and not parts["touched"]
+        return (all(self._nested(sim, i) for i in range(1, len(self.RADII)))
+                and not any(sim.touching(f"cup_{i}") for i in range(len(self.RADII))))
 
     def success_parts(self, sim):
         return {"nested": sum(int(self._nested(sim, i)) for i in range(1, len(self.RADII))),
