@@ -490,6 +490,7 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
     model-space success); ``max_loss_old``: see ``fpo_update``; ``demos``: the training
     demonstrations' ``rollout.Chunks``, which ``cfg.lam_demo`` > 0 needs. Returns (metrics, rollout).
     With several processes (parallel.py) each rolls out its block of the groups; the metrics are over all."""
+    anchor = demo_anchor(cfg, wam, demos, it)  # refuses a missing demonstration set before the rollout
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it + (cfg.rl_seed << 40))
     pick = np.random.default_rng([cfg.seed, it, cfg.rl_seed]).choice(len(resets), cfg.groups, replace=len(resets) < cfg.groups)
     chosen, t0 = [resets[i] for i in pick], time.time()
@@ -508,7 +509,7 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
                        clip_eps=cfg.clip_eps, max_grad_norm=cfg.max_grad_norm, max_log_ratio=cfg.max_log_ratio,
                        generator=g, reuse_trunk=reuse_trunk, target_kl=cfg.target_kl,
                        objective=cfg.objective, max_loss_old=max_loss_old,
-                       demo_loss=demo_anchor(cfg, wam, demos, it), lam_demo=cfg.lam_demo)
+                       demo_loss=anchor, lam_demo=cfg.lam_demo)
     t2 = time.time()
     acts, adv = parallel.cat(roll.actions), parallel.cat(adv)
     extra = {"motion": (acts[..., 1:, :6] - acts[..., :-1, :6]).abs().sum(-1).mean().item()}
