@@ -816,6 +816,46 @@ def endings(arms: dict, episodes: int, out: str) -> dict:
     return res
 
 
+def lids(run: str, out: str, past: float = 115.0) -> dict:
+    """Which lid angles the world model of a laptop run was trained on: each of its training
+    episodes (the train split of the demonstrations, play data and, with ``--policy-episodes``, the
+    SFT policy's episodes) replayed open loop in UR5Sim from its seed, every control step's lid angle
+    read. Per source: how many replays repeat the recorded success of every step, and the share of
+    episodes whose lid passes ``past`` degrees (beyond any reset's opening, toward the stop near
+    120: pushed further open), ends there, ends shut, and of frames past it. ``endings`` gives the
+    same shares for a policy's held-out episodes."""
+    if run_settings(run)["task"] != "laptop":
+        raise ValueError(f"{run}: not a laptop run; lids reads the laptop's lid")
+    env = ur5.UR5Sim("laptop", image_size=16, cameras=("front",))  # the images are not read
+    res = {"run": run, "past_deg": past, "sources": {}}
+    for name in ("demos", "play", "policy"):
+        path = os.path.join(run, f"{name}.npz")
+        if not os.path.isfile(path):
+            continue
+        eps, lid, shut, same = train.split(ur5.load_episodes(path))[0], [], [], 0
+        for ep in eps:
+            env.reset(int(ep["seed"]))
+            deg, ok = [env.success_parts()["lid_deg"]], [env.success()]
+            for a in np.asarray(ep["actions"], np.float64):
+                env.step(a[None])
+                deg.append(env.success_parts()["lid_deg"])
+                ok.append(env.success())
+            lid.append(np.array(deg))
+            shut.append(env.success_parts()["lid_shut"])
+            same += ok == np.asarray(ep["successes"], bool).tolist()
+        r = res["sources"][name] = {
+            "episodes": len(eps), "replays_recorded": same,
+            "passes": float(np.mean([d.max() > past for d in lid])), "ends_past": float(np.mean([d[-1] > past for d in lid])),
+            "ends_shut": float(np.mean(shut)),
+            "frames_past": float(np.mean(np.concatenate(lid) > past)), "end_deg": [float(d[-1]) for d in lid]}
+        print(f"[lids] {name}: {r['episodes']} training episodes ({same} replays repeat their recorded successes); "
+              f"lid past {past:g} deg at some step in {r['passes']:.1%}, at the end in {r['ends_past']:.1%}, shut at "
+              f"the end in {r['ends_shut']:.1%}; frames past {past:g} deg {r['frames_past']:.1%}", flush=True)
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    train.write_json(out, res)
+    return res
+
+
 def mcnemar_exact(b: int, c: int) -> float:
     """Two-sided exact McNemar test of paired trials: of the ``b + c`` discordant ones (``b`` won only
     by one policy, ``c`` only by the other), the Binomial(b + c, 1/2) probability of a split at least
@@ -1130,6 +1170,7 @@ COMMANDS = {
     "bench": "speed measured side by side in one run (bench.json)",
     "curve": "a run's RL replayed with the true success of every iteration's rollouts (truth_curve.json)",
     "endings": "how the laptop's episodes end (lid shut, base moved), arm by arm, from re-evaluated checkpoints",
+    "lids": "which lid angles a laptop run's world model was trained on: its training episodes replayed in the simulator",
     "processes": "1 process x 2 threads against 2 processes x 1 thread (torchrun) on the same short run",
 }
 
@@ -1230,6 +1271,19 @@ def main(argv=None):
         try:
             return endings(arms, a.eval_episodes, a.out)
         except ValueError as err:
+            p.error(str(err))
+    if cmd == "lids":
+        p = argparse.ArgumentParser(prog="experiments.py lids", description=COMMANDS[cmd] + ": how often the lid "
+                                    "is pushed further open, past any reset's opening, or shut (compare endings)")
+        p.add_argument("--run", required=True, help="a finished laptop run directory (its demos.npz, play.npz, "
+                       "policy.npz)")
+        p.add_argument("--out", required=True, help="the JSON file to write (with each episode's final lid angle)")
+        a = p.parse_args(rest)
+        if not os.path.isfile(os.path.join(a.run, "config.json")):
+            p.error(f"{a.run!r}: not a run directory (no config.json)")
+        try:
+            return lids(a.run, a.out)
+        except (ValueError, FileNotFoundError) as err:
             p.error(str(err))
     if cmd == "processes":
         p = argparse.ArgumentParser(prog="experiments.py processes", description=COMMANDS[cmd] + ": the full run's "

@@ -244,6 +244,21 @@ def test_endings_repeat_the_runs_evaluation(micro_run, tmp_path):
     assert json.load(open(out))["arms"]["both"]["shares"] == res["arms"]["both"]["shares"]
 
 
+def test_lids_replay_the_training_episodes(micro_run, tmp_path):
+    res = experiments.lids(micro_run, str(tmp_path / "lids.json"))
+    assert set(res["sources"]) == {"demos", "play"}  # no --policy-episodes: no policy.npz
+    for r in res["sources"].values():
+        assert r["replays_recorded"] == r["episodes"] == len(r["end_deg"]) == 4  # the train split of 5
+        assert r["ends_past"] <= r["passes"] and 0 <= r["frames_past"] <= r["passes"]
+    assert json.load(open(tmp_path / "lids.json"))["sources"] == res["sources"]
+    other = tmp_path / "duck"
+    other.mkdir()
+    json.dump({**json.load(open(os.path.join(micro_run, "config.json"))), "task": "duck"}, open(other / "config.json", "w"))
+    with pytest.raises(ValueError, match="not a laptop run"):
+        experiments.lids(str(other), str(tmp_path / "no.json"))
+    assert not (tmp_path / "no.json").exists()
+
+
 def test_within_group_auroc_ignores_groups_with_one_outcome():
     score = np.array([[0.1, 0.9, 0.5], [3.0, 2.0, 1.0], [1.0, 2.0, 3.0]])
     truth = np.array([[False, True, False], [True, True, True], [True, False, False]])
