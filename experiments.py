@@ -338,7 +338,7 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
         if cfg.task == "laptop":  # which of the true endings the model's final frames pass for successes
             called, kinds = (prob > 0.5).ravel(), np.array([laptop_ending(e) for e in ends])
             groups_of = {k: kinds == k for k in LAPTOP_ENDINGS}
-            groups_of["lid past 115 degrees"] = np.array([e["lid_deg"] > 115 for e in ends])
+            groups_of[f"lid past {LID_PUSHED_OPEN:g} degrees"] = np.array([e["lid_deg"] > LID_PUSHED_OPEN for e in ends])
             r["classifier_success_by_ending"] = {k: {"share": float(m.mean()), "called_success": float(called[m].mean())
                                                      if m.any() else None} for k, m in groups_of.items()}
             print(f"   {policy}: true endings, and how many of each the classifier calls successes: " + "; ".join(
@@ -773,6 +773,7 @@ def gather(runs: list, out: str) -> dict:
 
 
 LAPTOP_ENDINGS = ("success", "shut, base moved", "open, base in place", "open, base moved")
+LID_PUSHED_OPEN = 115.0  # degrees: beyond any reset's opening (95..115), toward the stop near 120
 
 
 def laptop_ending(state: dict) -> str:
@@ -816,13 +817,12 @@ def endings(arms: dict, episodes: int, out: str) -> dict:
     return res
 
 
-def lids(run: str, out: str, past: float = 115.0) -> dict:
+def lids(run: str, out: str, past: float = LID_PUSHED_OPEN) -> dict:
     """Which lid angles the world model of a laptop run was trained on: each of its training
     episodes (the train split of the demonstrations, play data and, with ``--policy-episodes``, the
     SFT policy's episodes) replayed open loop in UR5Sim from its seed, every control step's lid angle
     read. Per source: how many replays repeat the recorded success of every step, and the share of
-    episodes whose lid passes ``past`` degrees (beyond any reset's opening, toward the stop near
-    120: pushed further open), ends there, ends shut, and of frames past it. ``endings`` gives the
+    episodes whose lid passes ``past`` degrees (pushed further open), ends there, ends shut, and of frames past it. ``endings`` gives the
     same shares for a policy's held-out episodes."""
     if run_settings(run)["task"] != "laptop":
         raise ValueError(f"{run}: not a laptop run; lids reads the laptop's lid")
@@ -835,13 +835,13 @@ def lids(run: str, out: str, past: float = 115.0) -> dict:
         eps, lid, shut, same = train.split(ur5.load_episodes(path))[0], [], [], 0
         for ep in eps:
             env.reset(int(ep["seed"]))
-            deg, ok = [env.success_parts()["lid_deg"]], [env.success()]
+            parts, ok = [env.success_parts()], [env.success()]
             for a in np.asarray(ep["actions"], np.float64):
                 env.step(a[None])
-                deg.append(env.success_parts()["lid_deg"])
+                parts.append(env.success_parts())
                 ok.append(env.success())
-            lid.append(np.array(deg))
-            shut.append(env.success_parts()["lid_shut"])
+            lid.append(np.array([q["lid_deg"] for q in parts]))
+            shut.append(parts[-1]["lid_shut"])
             same += ok == np.asarray(ep["successes"], bool).tolist()
         r = res["sources"][name] = {
             "episodes": len(eps), "replays_recorded": same,
@@ -1283,7 +1283,7 @@ def main(argv=None):
             p.error(f"{a.run!r}: not a run directory (no config.json)")
         try:
             return lids(a.run, a.out)
-        except (ValueError, FileNotFoundError) as err:
+        except ValueError as err:
             p.error(str(err))
     if cmd == "processes":
         p = argparse.ArgumentParser(prog="experiments.py processes", description=COMMANDS[cmd] + ": the full run's "
