@@ -1272,19 +1272,6 @@ def main(argv=None):
             return endings(arms, a.eval_episodes, a.out)
         except ValueError as err:
             p.error(str(err))
-    if cmd == "lids":
-        p = argparse.ArgumentParser(prog="experiments.py lids", description=COMMANDS[cmd] + ": how often the lid "
-                                    "is pushed further open, past any reset's opening, or shut (compare endings)")
-        p.add_argument("--run", required=True, help="a finished laptop run directory (its demos.npz, play.npz, "
-                       "policy.npz)")
-        p.add_argument("--out", required=True, help="the JSON file to write (with each episode's final lid angle)")
-        a = p.parse_args(rest)
-        if not os.path.isfile(os.path.join(a.run, "config.json")):
-            p.error(f"{a.run!r}: not a run directory (no config.json)")
-        try:
-            return lids(a.run, a.out)
-        except ValueError as err:
-            p.error(str(err))
     if cmd == "processes":
         p = argparse.ArgumentParser(prog="experiments.py processes", description=COMMANDS[cmd] + ": the full run's "
                                     "models and RL settings, " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in
@@ -1350,9 +1337,18 @@ def main(argv=None):
         p.add_argument("--out", default=None, help="JSON file (default RUN/bench.json, runs/bench.json without --run)")
     if cmd == "curve":
         p.add_argument("--out", default=None, help="JSON file (default RUN/truth_curve.json)")
+    if cmd == "lids":
+        p.description += (": how often the lid is pushed further open, past any reset's opening, or shut (compare "
+                          "endings); --run is a laptop run (its demos.npz, play.npz, policy.npz are replayed)")
+        p.add_argument("--out", required=True, help="the JSON file to write (with each episode's final lid angle)")
     a = p.parse_args(rest)
     if a.run is not None and not os.path.isfile(os.path.join(a.run, "config.json")):
         p.error(f"--run {a.run!r}: not a run directory (no config.json)")
+    if cmd == "lids":
+        try:
+            return lids(a.run, a.out)
+        except ValueError as err:
+            p.error(str(err))
     if cmd == "bench":
         res = bench(a.run)
         print_bench(res)
