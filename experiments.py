@@ -52,6 +52,12 @@ def run_settings(run: str) -> dict:
     return {**asdict(train.Config()), **json.load(open(os.path.join(run, "config.json")))}
 
 
+def save_json(path: str, obj) -> None:
+    """``obj`` as JSON at a caller-given ``path``, its directory made if missing (``--out results/x.json``)."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    train.write_json(path, obj)
+
+
 def read_metrics(path: str, stage: str | None = None) -> list:
     """The records of a ``metrics.jsonl`` (of one ``stage``), skipping lines torn by a kill."""
     rows, torn = [], 0
@@ -381,8 +387,7 @@ def world_models(runs: list, out: str | None, groups: int = 16, group_size: int 
                    "auroc_reward_vs_truth": r["sft"]["reward"]["combined"]["auroc_within_groups"]}
     result = {**top, "models": models}
     if out:
-        os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-        train.write_json(out, result)
+        save_json(out, result)
     return result
 
 
@@ -554,8 +559,7 @@ def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | 
                "arms": {arm: {s: r["outcomes"] for s, r in per.items()} for arm, per in per_arm.items()},
                "control_steps": {arm: {s: r["control_steps"] for s, r in per.items()} for arm, per in per_arm.items()},
                "pooled": {arm: pooled(per) for arm, per in per_arm.items()}, "config": config}
-    os.makedirs(os.path.dirname(results) or ".", exist_ok=True)
-    train.write_json(results, summary)
+    save_json(results, summary)
     print(q2_table(summary))
     return summary
 
@@ -591,7 +595,7 @@ def truth_curve(run: str, path: str | None = None) -> dict:
     last = {r["iteration"]: r for r in read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
     out = {"run": run, "curve": [{k: last[i][k] for k in ("iteration", "reward", "r_goal", "motion", "true_success")}
                                  for i in sorted(last)]}
-    train.write_json(path or os.path.join(run, "truth_curve.json"), out)
+    save_json(path or os.path.join(run, "truth_curve.json"), out)
     for r in out["curve"]:
         print(f"iteration {r['iteration']:3d}  goal reward {r['r_goal']:8.1f}  true success {r['true_success']:.3f}")
     return out
@@ -767,8 +771,7 @@ def gather(runs: list, out: str) -> dict:
     pool = {arm: pooled({r["run"]: r["eval"][arm] for r in rows}) for arm in ("sft", "rl")}
     print("pooled  " + "  ".join(f"{arm} {p['success_rate']:.1%} [{p['ci95'][0]:.2f}, {p['ci95'][1]:.2f}] "
                                  f"({p['successes']}/{p['episodes']})" for arm, p in pool.items()), flush=True)
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    train.write_json(out, {"runs": rows, "pooled": pool})
+    save_json(out, {"runs": rows, "pooled": pool})
     return {"runs": rows, "pooled": pool}
 
 
@@ -812,8 +815,7 @@ def endings(arms: dict, episodes: int, out: str) -> dict:
     for name, a in res["arms"].items():
         same = [r["same_as_summary"] for r in a["checkpoints"].values()]
         print(f"{name:28s}" + "".join(f"{a['shares'][k]:22.1%}" for k in LAPTOP_ENDINGS) + f"  {same}")
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    train.write_json(out, res)
+    save_json(out, res)
     return res
 
 
@@ -851,8 +853,7 @@ def lids(run: str, out: str, past: float = LID_PUSHED_OPEN) -> dict:
         print(f"[lids] {name}: {r['episodes']} training episodes ({same} replays repeat their recorded successes); "
               f"lid past {past:g} deg at some step in {r['passes']:.1%}, at the end in {r['ends_past']:.1%}, shut at "
               f"the end in {r['ends_shut']:.1%}; frames past {past:g} deg {r['frames_past']:.1%}", flush=True)
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    train.write_json(out, res)
+    save_json(out, res)
     return res
 
 
@@ -1288,7 +1289,7 @@ def main(argv=None):
             p.error(f"--threads {a.threads} must be a multiple of --procs {a.procs}")
         res = processes(a.dir, a.procs, a.threads, a.repeat)
         print_processes(res)
-        train.write_json(a.out or os.path.join(a.dir, "processes.json"), res)
+        save_json(a.out or os.path.join(a.dir, "processes.json"), res)
         return res
     if cmd == "fidelity":
         p = argparse.ArgumentParser(prog="experiments.py fidelity", description=COMMANDS[cmd])
@@ -1353,8 +1354,7 @@ def main(argv=None):
         res = bench(a.run)
         print_bench(res)
         path = a.out or os.path.join(a.run or "runs", "bench.json")
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        train.write_json(path, res)
+        save_json(path, res)
         return res
     if cmd == "q1":
         return q1(a.run, a.inits, a.per_init, a.chunks)
@@ -1370,8 +1370,7 @@ def main(argv=None):
     if cmd == "reward":
         res = reward_truth(a.run, a.groups, a.group_size, a.chunks)
         path = a.out or os.path.join(a.run, "reward_truth.json")
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        train.write_json(path, res)
+        save_json(path, res)
         return res
     return q3(a.run)
 

@@ -234,7 +234,7 @@ def test_laptop_endings_by_hand():
 
 
 def test_endings_repeat_the_runs_evaluation(micro_run, tmp_path):
-    out = str(tmp_path / "endings.json")
+    out = str(tmp_path / "results" / "endings.json")  # --out's directory is made if missing
     ckpts = [os.path.join(micro_run, f) for f in ("sft.pt", "rl.pt")]
     res = experiments.endings({"both": ckpts}, MICRO.eval_episodes, out)
     per = res["arms"]["both"]["checkpoints"]
