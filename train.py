@@ -109,6 +109,9 @@ class Config:
                               "model's training data", AT_LEAST_0)
     wm_sample_steps: int = _f(0, "0: a regression world model (the conditional mean); K: a generative one (flow "
                               "matching) sampled in K UniPC steps", AT_LEAST_0)
+    wm_change_std: float = _f(0.0, "generative world model: 0, a flow over the frames; s > 0, over their change "
+                              "from the current frame / s, preconditioned as EDM does (s about the change's std: "
+                              "0.12 on the laptop's play clips)", AT_LEAST_0)
     wm_arch: str = _f("patch", "world model network: patch (a transformer over patches) or unet (convolutional)",
                       one_of("patch", "unet"))
     wm_patch: int = _f(8, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
@@ -198,6 +201,8 @@ class Config:
             _bad("goal_image", "model", "frame with --world-model sim (no learned model to imagine the goal)")
         if cfg.wm_unroll > 1 and cfg.wm_sample_steps:
             _bad("wm_unroll", cfg.wm_unroll, "1 with --wm-sample-steps > 0 (a generative model is not unrolled)")
+        if cfg.wm_change_std and not cfg.wm_sample_steps:
+            _bad("wm_change_std", cfg.wm_change_std, "0 without --wm-sample-steps (it sets a generative model's flow)")
         cfg.device = str(parallel.device(cfg.device) or _bad(
             "device", cfg.device, "auto, cpu, or cuda / cuda:N where torch sees that CUDA device"))
         try:  # the models' own checks (patch, heads), before any work
@@ -231,7 +236,7 @@ class Config:
     def wm_config(self) -> WMConfig:
         return WMConfig(image_size=self.latent_size, arch=self.wm_arch, patch=self.wm_patch, width=self.wm_width,
                         depth=self.wm_depth, cameras=self.views, generative=self.wm_sample_steps > 0,
-                        sample_steps=max(1, self.wm_sample_steps))
+                        sample_steps=max(1, self.wm_sample_steps), change_std=self.wm_change_std)
 
 
 # The smoke run: a handful of laptop demonstrations and models that train in seconds.
@@ -668,7 +673,8 @@ STAGES = {
     "sft": ("sft.pt", ("seed", "latent_size", "wam_width", "wam_depth", "head_width", "head_depth", "sft_steps",
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
-    "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_arch", "wm_patch", "wm_width",
+    "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_change_std", "wm_arch", "wm_patch",
+                                       "wm_width",
                                        "wm_depth", "wm_steps", "wm_batch", "wm_lr", "wm_unroll", "val_every"),
                     ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",

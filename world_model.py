@@ -14,7 +14,13 @@ Two ways to train the same network (``WMConfig.generative``):
   everywhere here): the network also sees the noisy future z_tau and tau, predicts the clean
   frames, and ``predict`` integrates the flow with UniPC in ``sample_steps`` steps from noise drawn
   with the caller's ``generator``, so a sample commits to one future. One step gives the
-  prediction from pure noise, the regression's mean again.
+  prediction from pure noise, the regression's mean again. With ``change_std`` = s > 0 the flow
+  runs instead over u = (frames - current frame) / s, the change scaled to about unit variance
+  (pixels that stay put are u = 0, not data as far from the noise as any other), and the clean u
+  is preconditioned as in EDM (Karras et al. 2022): the network sees z_tau scaled to unit
+  variance, and u = c_skip z_tau + c_out F, c_skip and c_out those of the best linear guess of u
+  from z_tau for u ~ N(0, 1). Near tau = 1 the guess is then the noisy input itself, which a
+  network without the skip has to learn to pass through.
 
 Either way each frame is predicted as a change of the current frame (zero-initialised, so an
 untrained model is the copy-the-last-frame baseline that a trained one must beat).
@@ -64,11 +70,14 @@ class WMConfig:
     heads: int = 4
     generative: bool = False  # flow matching over the future frames instead of regression (module docstring)
     sample_steps: int = 4  # UniPC steps of a generative model's predict
+    change_std: float = 0.0  # generative: 0, a flow over the frames; s > 0, over their change / s (module docstring)
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
         if self.sample_steps < 1:
             raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
+        if self.change_std < 0 or (self.change_std and not self.generative):
+            raise ValueError(f"change_std must be 0, or > 0 for a generative model, got {self.change_std}")
         if self.arch not in ("patch", "unet"):
             raise ValueError(f"arch must be 'patch' or 'unet', got {self.arch!r}")
         if self.arch == "patch" and self.image_size % self.patch:
@@ -239,6 +248,12 @@ class ActionConditionedWorldModel(nn.Module):
     def _pixels(x) -> torch.Tensor:  # the inverse of _normalise, back on [0, 255]
         return (x + 1.0) * 127.5
 
+    def _to_flow(self, x, current) -> torch.Tensor:  # normalised frames -> the flow's data
+        return (x - current) / self.config.change_std if self.config.change_std else x
+
+    def _from_flow(self, u, current) -> torch.Tensor:
+        return current + self.config.change_std * u if self.config.change_std else u
+
     def _frames(self, frames) -> torch.Tensor:
         cfg = self.config
         want = (1 + cfg.history_frames, len(cfg.cameras), 3)
@@ -258,31 +273,40 @@ class ActionConditionedWorldModel(nn.Module):
 
     def _forward(self, images, poses_history, poses_future, z=None, tau=None) -> torch.Tensor:
         """Normalised predicted (clean) frames ``[B, T_w, V, 3, S, S]`` in [-1, 1]; a generative
-        model also takes the noisy future ``z`` (same layout) at flow time ``tau [B]``."""
+        model also takes the noisy future ``z`` (same layout, in the flow's units) at flow time
+        ``tau [B]``."""
         cfg = self.config
         x = self._frames(images)
         B, Th, V, C, S, _ = x.shape
         p, n = cfg.patch, cfg.image_size // cfg.patch
         poses = torch.cat([self._poses(poses_history, cfg.history_poses, "poses_history", B),
                            self._poses(poses_future, cfg.future_poses, "poses_future", B)], 1)
+        z_in = z
+        if cfg.generative and cfg.change_std:  # EDM's preconditioning for data of unit variance
+            t = tau.view(-1, 1, 1, 1, 1, 1)
+            scale = (t ** 2 + (1 - t) ** 2).sqrt()
+            z_in, c_skip, c_out = z / scale, t / scale ** 2, (1 - t) / scale
         if cfg.arch == "unet":
             c = self.cond(poses.flatten(1))[:, None] + self.view_emb  # [B, V, c_cond]
             if cfg.generative:
                 c = c + self.time(_time_embedding(tau, c.shape[-1]))[:, None]
-            frames = torch.cat([x] + ([z] if cfg.generative else []), 1)  # [B, T, V, 3, S, S]
-            delta = self.unet(frames.transpose(1, 2).reshape(B * V, -1, S, S), c.reshape(B * V, -1))
-            return (x[:, -1:] + delta.reshape(B, V, cfg.frames, C, S, S).transpose(1, 2)).clamp(-1.0, 1.0)
+            frames = torch.cat([x] + ([z_in] if cfg.generative else []), 1)  # [B, T, V, 3, S, S]
+            out = self.unet(frames.transpose(1, 2).reshape(B * V, -1, S, S), c.reshape(B * V, -1))
+            out = out.reshape(B, V, cfg.frames, C, S, S).transpose(1, 2)
+        else:
+            def tokens(frames):  # [B, T, V, C, S, S] -> one token per (view, patch) through time
+                return frames.reshape(B, -1, V, C, n, p, n, p).permute(0, 2, 4, 6, 1, 3, 5, 7).reshape(B, V * n * n, -1)
 
-        def tokens(frames):  # [B, T, V, C, S, S] -> one token per (view, patch) through time
-            return frames.reshape(B, -1, V, C, n, p, n, p).permute(0, 2, 4, 6, 1, 3, 5, 7).reshape(B, V * n * n, -1)
-
-        patch = self.patch_in(tokens(x))
-        if cfg.generative:
-            patch = patch + self.noisy_in(tokens(z)) + self.time(_time_embedding(tau, cfg.width))[:, None]
-        h = torch.cat([patch, self.pose_in(poses)], 1) + self.pos_emb
-        h = self.norm(self.blocks(h))[:, : self.n_patch]
-        delta = self.out(h).reshape(B, V, n, n, cfg.frames, C, p, p).permute(0, 4, 1, 5, 2, 6, 3, 7)
-        return (x[:, -1:] + delta.reshape(B, cfg.frames, V, C, S, S)).clamp(-1.0, 1.0)
+            patch = self.patch_in(tokens(x))
+            if cfg.generative:
+                patch = patch + self.noisy_in(tokens(z_in)) + self.time(_time_embedding(tau, cfg.width))[:, None]
+            h = torch.cat([patch, self.pose_in(poses)], 1) + self.pos_emb
+            h = self.norm(self.blocks(h))[:, : self.n_patch]
+            out = self.out(h).reshape(B, V, n, n, cfg.frames, C, p, p).permute(0, 4, 1, 5, 2, 6, 3, 7)
+            out = out.reshape(B, cfg.frames, V, C, S, S)
+        if cfg.generative and cfg.change_std:
+            return self._from_flow(c_skip * z + c_out * out, x[:, -1:]).clamp(-1.0, 1.0)
+        return (x[:, -1:] + out).clamp(-1.0, 1.0)
 
     def predict(self, images, poses_history, poses_future, generator=None, noise=None) -> torch.Tensor:
         """V^W of `eq:world-consequence`: frames ``[B, T_w, V, 3, S, S]`` on [0, 255] at
@@ -298,20 +322,22 @@ class ActionConditionedWorldModel(nn.Module):
             B, cfg = len(images), self.config
             shape = (B, cfg.frames, len(cfg.cameras), 3, cfg.image_size, cfg.image_size)
             noise = (torch.randn(B, self.noise_dim, generator=generator) if noise is None else noise).to(self.device)
+            current = self._frames(images)[:, -1:]
 
             def velocity(z, tau):  # x-prediction, as the WAM's video stream (1 - tau clipped at 0.05)
-                x0 = self._forward(images, poses_history, poses_future, z.reshape(shape), tau).reshape(B, -1)
-                return (x0 - z) / (1.0 - tau[:, None]).clamp_min(0.05)
+                x0 = self._forward(images, poses_history, poses_future, z.reshape(shape), tau)
+                return (self._to_flow(x0, current).reshape(B, -1) - z) / (1.0 - tau[:, None]).clamp_min(0.05)
 
             z = unipc.unipc_sample(velocity, noise, unipc.time_grid(cfg.sample_steps))
-            return self._pixels(z.reshape(shape).clamp(-1.0, 1.0))
+            return self._pixels(self._from_flow(z.reshape(shape), current).clamp(-1.0, 1.0))
 
     def loss(self, batch: dict, generator=None) -> torch.Tensor:
         """Squared error of the predicted frames against ``batch["target"] [B, T_w, V, 3, S, S]`` on
         [0, 255], in normalised units, weighted by 1 + CHANGE_WEIGHT * |target - current frame|;
         ``batch`` also holds ``images``, ``poses_history``, ``poses_future`` as for ``predict``. A
         generative model predicts the clean frames from z_tau = tau x + (1 - tau) eps, tau ~ U(0, 1)
-        (the flow-matching loss in x-prediction form, drawn with ``generator``)."""
+        (the flow-matching loss in x-prediction form, drawn with ``generator``; x the change over
+        ``change_std`` where that is set)."""
         return self._loss(batch, generator)[0]
 
     def _loss(self, batch: dict, generator=None) -> tuple:
@@ -324,7 +350,8 @@ class ActionConditionedWorldModel(nn.Module):
         if self.config.generative:
             tau = torch.rand(len(target), generator=generator).to(self.device)
             eps = torch.randn(target.shape, generator=generator).to(self.device)
-            z = tau.view(-1, 1, 1, 1, 1, 1) * target + (1 - tau.view(-1, 1, 1, 1, 1, 1)) * eps
+            u = self._to_flow(target, self._frames(batch["images"])[:, -1:])
+            z = tau.view(-1, 1, 1, 1, 1, 1) * u + (1 - tau.view(-1, 1, 1, 1, 1, 1)) * eps
         pred = self._forward(batch["images"], batch["poses_history"], batch["poses_future"], z, tau)
         # Pixels that change (the arm, the lid) are few; weighting them keeps the model from
         # learning a sharp static table and a vanishing arm.

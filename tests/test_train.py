@@ -268,6 +268,8 @@ def test_an_unrolled_world_model_is_chosen_on_its_unrolled_loss_and_kept_apart(t
     assert train.stage_key(cfg, "rl")["wm_unroll"] == 2  # never reused for a run that asks for 1
     with pytest.raises(ValueError, match="--wm-unroll must be 1 with --wm-sample-steps"):
         replace(MICRO, wm_unroll=2, wm_sample_steps=2).resolved()
+    with pytest.raises(ValueError, match="--wm-change-std must be 0 without --wm-sample-steps"):
+        replace(MICRO, wm_change_std=0.12).resolved()
 
 
 def test_wilson_interval():

@@ -170,6 +170,33 @@ def test_a_regression_model_ignores_the_generator_and_a_generative_one_trains():
     assert gen.loss(batch, torch.Generator().manual_seed(3)).item() < loss.item()
 
 
+@pytest.mark.parametrize("arch", ["patch", "unet"])
+def test_a_flow_over_the_change_returns_its_input_at_tau_1_and_starts_from_a_gaussian_change(arch):
+    cfg = WMConfig(image_size=16, arch=arch, patch=4, width=8 if arch == "unet" else 32, depth=1, heads=2,
+                   generative=True, sample_steps=8, change_std=0.1)
+    frames, ph, pf = inputs(B=4)
+    frames = 64 + frames / 2  # away from 0 and 255, so that clamping leaves the samples' change alone
+    current = frames[:, -1:] / 127.5 - 1
+    torch.manual_seed(0)
+    model = ActionConditionedWorldModel(cfg)
+    with torch.no_grad():
+        (model.unet.out[-1] if arch == "unet" else model.out).weight.normal_(0, 0.05)
+    model.freeze()
+    u = torch.randn(4, 8, 2, 3, 16, 16, generator=torch.Generator().manual_seed(1))
+    x0 = model._forward(frames, ph, pf, u, torch.ones(4))  # c_skip 1, c_out 0: the input, in frames
+    assert torch.allclose(x0, (current + 0.1 * u).clamp(-1, 1), atol=1e-6)
+    # Untrained, the network's output is zero and the samples are the current frame plus the prior
+    # of the best linear guess, a change ~ N(0, change_std^2); one step is the copy baseline.
+    untrained = ActionConditionedWorldModel(cfg).freeze()
+    change = (untrained.predict(frames, ph, pf, torch.Generator().manual_seed(2)) - frames[:, -1:]) / 127.5
+    assert change.mean().abs().item() < 0.01 and change.std().item() == pytest.approx(0.1, rel=0.05)
+    untrained.config.sample_steps = 1
+    video = untrained.predict(frames, ph, pf, torch.Generator().manual_seed(2))
+    assert torch.allclose(video, frames[:, -1:].expand_as(video), atol=0.1)  # 1e-3 of the noise is left
+    with pytest.raises(ValueError, match="change_std"):
+        WMConfig(change_std=0.1)  # a regression model has no flow
+
+
 @pytest.mark.parametrize("generative", [False, True])
 def test_the_unet_starts_as_the_copy_baseline_and_uses_every_input(generative):
     cfg = WMConfig(image_size=16, arch="unet", width=8, depth=1, generative=generative, sample_steps=2)
