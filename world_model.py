@@ -23,7 +23,8 @@ Two ways to train the same network (``WMConfig.generative``):
   network without the skip has to learn to pass through.
 
 Either way each frame is predicted as a change of the current frame (zero-initialised, so an
-untrained model is the copy-the-last-frame baseline that a trained one must beat).
+untrained model is the copy-the-last-frame baseline that a trained one must beat; untrained, a
+flow over the change samples that frame plus a change drawn from N(0, s^2)).
 
 Two networks (``WMConfig.arch``):
 
