@@ -283,7 +283,7 @@ class ActionConditionedWorldModel(nn.Module):
         poses = torch.cat([self._poses(poses_history, cfg.history_poses, "poses_history", B),
                            self._poses(poses_future, cfg.future_poses, "poses_future", B)], 1)
         z_in = z
-        if cfg.generative and cfg.change_std:  # EDM's preconditioning for data of unit variance
+        if cfg.change_std:  # (generative only) EDM's preconditioning for data of unit variance
             t = tau.view(-1, 1, 1, 1, 1, 1)
             scale = (t ** 2 + (1 - t) ** 2).sqrt()
             z_in, c_skip, c_out = z / scale, t / scale ** 2, (1 - t) / scale
@@ -305,7 +305,7 @@ class ActionConditionedWorldModel(nn.Module):
             h = self.norm(self.blocks(h))[:, : self.n_patch]
             out = self.out(h).reshape(B, V, n, n, cfg.frames, C, p, p).permute(0, 4, 1, 5, 2, 6, 3, 7)
             out = out.reshape(B, cfg.frames, V, C, S, S)
-        if cfg.generative and cfg.change_std:
+        if cfg.change_std:
             return self._from_flow(c_skip * z + c_out * out, x[:, -1:]).clamp(-1.0, 1.0)
         return (x[:, -1:] + out).clamp(-1.0, 1.0)
 
@@ -348,15 +348,16 @@ class ActionConditionedWorldModel(nn.Module):
         if target.shape != want:
             raise ValueError(f"target must be [B, {self.config.frames}, V, 3, H, W], got {tuple(batch['target'].shape)}")
         z = tau = None
+        current = self._frames(batch["images"])[:, -1:]
         if self.config.generative:
             tau = torch.rand(len(target), generator=generator).to(self.device)
             eps = torch.randn(target.shape, generator=generator).to(self.device)
-            u = self._to_flow(target, self._frames(batch["images"])[:, -1:])
+            u = self._to_flow(target, current)
             z = tau.view(-1, 1, 1, 1, 1, 1) * u + (1 - tau.view(-1, 1, 1, 1, 1, 1)) * eps
         pred = self._forward(batch["images"], batch["poses_history"], batch["poses_future"], z, tau)
         # Pixels that change (the arm, the lid) are few; weighting them keeps the model from
         # learning a sharp static table and a vanishing arm.
-        change = (target - self._frames(batch["images"])[:, -1:]).abs().mean(-3, keepdim=True)
+        change = (target - current).abs().mean(-3, keepdim=True)
         w = 1.0 + CHANGE_WEIGHT * change
         return (w * (pred - target).pow(2)).mean() / w.mean(), pred
 
