@@ -43,7 +43,7 @@ from world_model import ActionConditionedWorldModel
 def load_run(run: str):
     """(Config, frozen world model, training demonstrations) of a finished run directory."""
     cfg = train.Config(**json.load(open(os.path.join(run, "config.json"))))
-    wm = train.load_model(os.path.join(run, "world_model.pt"), ActionConditionedWorldModel, cfg.device).freeze()
+    wm = train.load_world_model(cfg, os.path.join(run, "world_model.pt"))
     return cfg, wm, train.split(ur5.load_episodes(os.path.join(run, "demos.npz")))[0]
 
 

@@ -108,7 +108,8 @@ class Config:
     policy_episodes: int = _f(0, "episodes of the SFT policy in the simulator, before RL, added to the world "
                               "model's training data", AT_LEAST_0)
     wm_sample_steps: int = _f(0, "0: a regression world model (the conditional mean); K: a generative one (flow "
-                              "matching) sampled in K UniPC steps", AT_LEAST_0)
+                              "matching) sampled in K UniPC steps (its training depends only on K > 0, so "
+                              "--init-from reuses it at another K)", AT_LEAST_0)
     wm_change_std: float = _f(0.0, "generative world model: 0, a flow over the frames; s > 0, over their change "
                               "from the current frame / s, preconditioned as EDM does (s about the change's std: "
                               "0.12 on the laptop's play clips)", AT_LEAST_0)
@@ -222,6 +223,10 @@ class Config:
         return {"traj": (self.lam_traj, 0.0), "goal": (0.0, self.lam_goal)}.get(self.reward, (self.lam_traj, self.lam_goal))
 
     @property
+    def wm_generative(self) -> bool:  # what training depends on; the steps are only how RL samples it
+        return self.wm_sample_steps > 0
+
+    @property
     def views(self) -> tuple:
         return _views(self.cameras)
 
@@ -290,6 +295,15 @@ def load_model(path: str, kind: type, device="cpu"):
     model = kind(KINDS[kind][0](**ckpt["config"]))
     model.load_state_dict(ckpt["state_dict"])
     return model.to(device)
+
+
+def load_world_model(cfg: Config, path: str) -> ActionConditionedWorldModel:
+    """A run's frozen world model, a generative one sampled in the run's --wm-sample-steps (which
+    may differ from those of the run that trained it)."""
+    wm = load_model(path, ActionConditionedWorldModel, cfg.device).freeze()
+    if wm.config.generative:
+        wm.config.sample_steps = cfg.wm_sample_steps
+    return wm
 
 
 class Log:
@@ -401,7 +415,7 @@ def train_world_model(cfg: Config, train_eps, val_eps, log: Log) -> ActionCondit
     fit("world_model", model, lambda idx, g: model.rollout_loss(calls(tr, idx), g),
         lambda idx, g: model.rollout_loss(calls(va, idx), g), len(tr), len(va),
         cfg.wm_steps, cfg.wm_batch, cfg.wm_lr, cfg.val_every, path, cfg.wm_seed, log, {"task": cfg.task})
-    return load_model(path, ActionConditionedWorldModel, cfg.device).freeze()
+    return load_world_model(cfg, path)
 
 
 # ------------------------------------------------------------------------------------ RL (Alg. 1)
@@ -673,14 +687,15 @@ STAGES = {
     "sft": ("sft.pt", ("seed", "latent_size", "wam_width", "wam_depth", "head_width", "head_depth", "sft_steps",
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
-    "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_sample_steps", "wm_change_std", "wm_arch",
+    "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_generative", "wm_change_std", "wm_arch",
                                        "wm_patch", "wm_width", "wm_depth", "wm_steps", "wm_batch", "wm_lr", "wm_unroll",
                                        "val_every"),
                     ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
                      "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",
                      "rl_lr_schedule", "iterations", "max_grad_norm", "max_log_ratio", "target_kl", "stop_cfm_growth",
-                     "lam_demo", "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc"),
+                     "lam_demo", "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc",
+                     "wm_sample_steps"),
            ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file
@@ -701,7 +716,10 @@ def _manifest(out: str) -> dict:
     """stage -> the settings recorded for it; a field recorded before it existed reads as its default."""
     path = os.path.join(out, MANIFEST)
     made = json.load(open(path)) if os.path.exists(path) else {}
-    return {stage: {**stage_key(Config(), stage), **key} for stage, key in made.items()}
+    # a world model recorded by its sampling steps (before those became RL's) was generative if they were > 0
+    return {stage: {**stage_key(Config(), stage), **({"wm_generative": key["wm_sample_steps"] > 0} if
+                                                     "wm_sample_steps" in key else {}), **key}
+            for stage, key in made.items()}
 
 
 def reusable(cfg: Config, stage: str) -> bool:
@@ -716,7 +734,8 @@ def reusable(cfg: Config, stage: str) -> bool:
                        "with --overwrite")
     diff = [k for k in want if made.get(k) != want[k]]
     if diff:
-        raise RunError(f"{path} was made with " + ", ".join(f"--{k.replace('_', '-')} {made.get(k)!r}" for k in diff)
+        flag = lambda k: "--wm-sample-steps > 0:" if k == "wm_generative" else f"--{k.replace('_', '-')}"  # noqa: E731
+        raise RunError(f"{path} was made with " + ", ".join(f"{flag(k)} {made.get(k)!r}" for k in diff)
                        + "; this run asks for " + ", ".join(f"{want[k]!r}" for k in diff)
                        + ". Use another --out (with --init-from to share what matches) or --overwrite.")
     done = read_checkpoint(path, WorldActionModel)["iteration"] if stage == "rl" else 0
@@ -853,7 +872,7 @@ def run(cfg: Config, resume: bool = False, overwrite: bool = False, init_from: s
     else:
         wm = stage("world model", "world_model", lambda: train_world_model(cfg, train_eps + play_train + policy_train,
                                                                            play_val + policy_val, log),
-                   lambda: load_model(wm_path, ActionConditionedWorldModel, cfg.device).freeze())
+                   lambda: load_world_model(cfg, wm_path))
     resets = rl_resets(cfg, train_eps, wm, wam.config.control_hz)
     rl_wam = stage("rl", "rl", lambda: rl_stage(cfg, load_model(sft_path, WorldActionModel, cfg.device), wm, resets,
                                                log, resume, demo_eps=train_eps))

@@ -578,6 +578,24 @@ def test_the_sft_policy_executions_join_the_world_model_data(tmp_path):
     assert wm.config.generative and wm.config.sample_steps == 2 and wm.config.patch == 4
 
 
+def test_a_generative_world_model_is_reused_at_other_sampling_steps_and_so_are_older_records(tmp_path):
+    first, one = tmp_path / "k2", tmp_path / "k1"
+    cfg = replace(MICRO, out=str(first), wm_sample_steps=2, wm_patch=4, iterations=1)
+    train.run(cfg)
+    train.run(replace(cfg, out=str(one), wm_sample_steps=1), init_from=str(first))
+    assert os.stat(one / "world_model.pt").st_ino == os.stat(first / "world_model.pt").st_ino  # not retrained
+    assert rl_rows(one)[0]["reward"] != rl_rows(first)[0]["reward"]  # RL sampled it in one step
+    assert train.load_world_model(replace(cfg, wm_sample_steps=1).resolved(), str(one / "world_model.pt")).config.sample_steps == 1
+    made = json.load(open(first / "stages.json"))
+    for stage in ("world_model", "rl"):  # as a run recorded them when the steps were the world model's own
+        made[stage]["wm_sample_steps"] = 2 if made[stage].pop("wm_generative") else 0
+    (first / "stages.json").write_text(json.dumps(made))
+    train.run(cfg, resume=True)
+    assert os.stat(first / "world_model.pt").st_ino == os.stat(one / "world_model.pt").st_ino
+    with pytest.raises(ValueError, match=r"was made with --wm-sample-steps > 0: True; this run asks for False"):
+        train.run(replace(cfg, wm_sample_steps=0, iterations=2), resume=True)
+
+
 def test_goal_images_from_the_world_models_own_prediction(tmp_path, monkeypatch):
     seen = []
     monkeypatch.setattr(train.rollout, "model_goals", lambda *a, **k: seen.append(a) or [np.full_like(
