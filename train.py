@@ -722,6 +722,11 @@ def _manifest(out: str) -> dict:
             for stage, key in made.items()}
 
 
+def _differs(made: dict, want: dict) -> list:
+    """The fields whose recorded value is not the one this run asks for (a field no longer used is moot)."""
+    return [k for k in want if made.get(k) != want[k]]
+
+
 def reusable(cfg: Config, stage: str) -> bool:
     """Whether ``stage``'s file in cfg.out can be reused: it exists and was made with the settings
     this run asks for. A file made with other settings is an error naming them (it would mix runs)."""
@@ -732,7 +737,7 @@ def reusable(cfg: Config, stage: str) -> bool:
     if made is None:
         raise RunError(f"{path} has no record in {MANIFEST} of the settings that made it; remove it, or rerun "
                        "with --overwrite")
-    diff = [k for k in want if made.get(k) != want[k]]
+    diff = _differs(made, want)
     if diff:
         flag = lambda k: "--wm-sample-steps > 0:" if k == "wm_generative" else f"--{k.replace('_', '-')}"  # noqa: E731
         raise RunError(f"{path} was made with " + ", ".join(f"{flag(k)} {made.get(k)!r}" for k in diff)
@@ -768,7 +773,7 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
             continue
         for d, record in made.items():
             src = os.path.join(d, name)
-            if record.get(stage) == stage_key(cfg, stage) and os.path.exists(src) and (
+            if stage in record and not _differs(record[stage], stage_key(cfg, stage)) and os.path.exists(src) and (
                     stage != "rl" or read_checkpoint(src, WorldActionModel)["iteration"] <= cfg.iterations):
                 for f in [name] + [f for f in os.listdir(d) if stage == "sft" and f.startswith("sft_step")]:
                     _link(os.path.join(d, f), os.path.join(cfg.out, f))

@@ -582,16 +582,16 @@ def test_a_generative_world_model_is_reused_at_other_sampling_steps_and_so_are_o
     first, one = tmp_path / "k2", tmp_path / "k1"
     cfg = replace(MICRO, out=str(first), wm_sample_steps=2, wm_patch=4, iterations=1)
     train.run(cfg)
-    train.run(replace(cfg, out=str(one), wm_sample_steps=1), init_from=str(first))
-    assert os.stat(one / "world_model.pt").st_ino == os.stat(first / "world_model.pt").st_ino  # not retrained
-    assert rl_rows(one)[0]["reward"] != rl_rows(first)[0]["reward"]  # RL sampled it in one step
-    assert train.load_world_model(replace(cfg, wm_sample_steps=1).resolved(), str(one / "world_model.pt")).config.sample_steps == 1
-    made = json.load(open(first / "stages.json"))
+    made, inode = json.load(open(first / "stages.json")), os.stat(first / "world_model.pt").st_ino
     for stage in ("world_model", "rl"):  # as a run recorded them when the steps were the world model's own
         made[stage]["wm_sample_steps"] = 2 if made[stage].pop("wm_generative") else 0
     (first / "stages.json").write_text(json.dumps(made))
     train.run(cfg, resume=True)
-    assert os.stat(first / "world_model.pt").st_ino == os.stat(one / "world_model.pt").st_ino
+    train.run(replace(cfg, out=str(one), wm_sample_steps=1), init_from=str(first))
+    assert os.stat(one / "world_model.pt").st_ino == os.stat(first / "world_model.pt").st_ino == inode  # not retrained
+    assert rl_rows(one)[0]["reward"] != rl_rows(first)[0]["reward"]  # RL sampled it in one step
+    wm = train.load_world_model(replace(cfg, wm_sample_steps=1).resolved(), str(one / "world_model.pt"))
+    assert wm.config.sample_steps == 1
     with pytest.raises(ValueError, match=r"was made with --wm-sample-steps > 0: True; this run asks for False"):
         train.run(replace(cfg, wm_sample_steps=0, iterations=2), resume=True)
 
