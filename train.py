@@ -716,10 +716,10 @@ def _manifest(out: str) -> dict:
     """stage -> the settings recorded for it; a field recorded before it existed reads as its default."""
     path = os.path.join(out, MANIFEST)
     made = json.load(open(path)) if os.path.exists(path) else {}
-    # a world model recorded by its sampling steps (before those became RL's) was generative if they were > 0
-    return {stage: {**stage_key(Config(), stage), **({"wm_generative": key["wm_sample_steps"] > 0} if
-                                                     "wm_sample_steps" in key else {}), **key}
-            for stage, key in made.items()}
+    for key in made.values():  # a world model recorded by its sampling steps, before those became RL's
+        if "wm_sample_steps" in key:
+            key.setdefault("wm_generative", key["wm_sample_steps"] > 0)
+    return {stage: {**stage_key(Config(), stage), **key} for stage, key in made.items()}
 
 
 def _differs(made: dict, want: dict) -> list:
