@@ -240,7 +240,7 @@ class Config:
 
     def wm_config(self) -> WMConfig:
         return WMConfig(image_size=self.latent_size, arch=self.wm_arch, patch=self.wm_patch, width=self.wm_width,
-                        depth=self.wm_depth, cameras=self.views, generative=self.wm_sample_steps > 0,
+                        depth=self.wm_depth, cameras=self.views, generative=self.wm_generative,
                         sample_steps=max(1, self.wm_sample_steps), change_std=self.wm_change_std)
 
 
