@@ -235,7 +235,7 @@ class WorldModelHistory:
                  members: tuple | None = None):
         cfg = world_model.config
         self.world_model, self.control_hz, self.generator = world_model, control_hz, generator
-        self.members = members or (slice(None), len(images))  # (these rows, of how many): see `draw`
+        self.members = members or (slice(None), len(images), 1)  # (these rows, of how many, sharing): see `draw`
         self.frames = world_model.resize(as_video(images)).expand(-1, 1 + cfg.history_frames, -1, -1, -1, -1)
         self.poses = torch.as_tensor(poses, dtype=torch.float32, device=world_model.device)[:, None].expand(
             -1, cfg.history_poses, -1)
@@ -243,8 +243,9 @@ class WorldModelHistory:
     def predict(self, actions):
         """(V^W ``[M, T_w, V, 3, S, S]``, the commanded future poses ``[M, T_w * pose_hz / frame_hz, 7]``)."""
         future = T_a(actions, self.poses[:, -1], self.control_hz, self.world_model.config.pose_hz)
-        noise = draw(self.generator, *self.members, self.world_model.noise_dim) if self.world_model.config.generative \
-            else None
+        rows, total, share = self.members
+        noise = draw(self.generator, rows, total, self.world_model.noise_dim, share) \
+            if self.world_model.config.generative else None
         return self.world_model.predict(self.frames, self.poses, future, noise=noise), future
 
     def advance(self, video: torch.Tensor, future_poses: torch.Tensor) -> None:
@@ -306,10 +307,11 @@ class SimulatorHistory:
         self.frames = video[:, -1:]
 
 
-def draw(generator, rows: slice, total: int, dim: int) -> torch.Tensor:
-    """Standard normal noise ``[rows, dim]`` cut from one draw for ``total`` members: a member's
+def draw(generator, rows: slice, total: int, dim: int, share: int = 1) -> torch.Tensor:
+    """Standard normal noise ``[rows, dim]`` cut from one draw for ``total`` members, one row for each
+    run of ``share`` consecutive members (a group's G, for noise shared within a group): a member's
     noise is the same whichever process holds it (parallel.py)."""
-    return torch.randn(total, dim, generator=generator)[rows]
+    return torch.randn(total // share, dim, generator=generator).repeat_interleave(share, 0)[rows]
 
 
 def start_history(world_model, resets, group_size: int, control_hz: float, generator=None, members=None):
@@ -335,7 +337,8 @@ def consequence_start(wam, world_model) -> int:
 def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: int, *, generator=None,
                         num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT, num_probes: int = 4,
                         lam_traj: float = 1.0, lam_goal: float = 1.0, part: range | None = None,
-                        critics: tuple = (), lam_unc: float = 0.0, on_chunk=None) -> Rollout:
+                        critics: tuple = (), lam_unc: float = 0.0, share_noise: bool = False,
+                        on_chunk=None) -> Rollout:
     """Alg. 1 lines 2-10 for B = len(resets) groups of G = ``group_size`` members sharing each reset
     (`eq:shared-reset`), N = ``num_chunks`` chunks: sample (V^C, a, z) with UniPC, predict
     V^W = W(o, T_a(a)), reward, and continue from o' = Ext_obs(V^W) (`eq:model-transition`).
@@ -348,12 +351,18 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     reward loses ``lam_unc`` times their ``reward.disagreement`` with V^W, predicted from W's
     history (``disagreement [B, G, N]`` in the result). Not in the paper.
 
+    ``share_noise``: a generative W samples each chunk of a group's G members from one noise, so that
+    the consequences within a group differ by the members' actions alone, not by W's draws (common
+    random numbers for the group-relative advantage). Not in the paper.
+
     ``on_chunk(n)``, if given, is called after each of the N chunks (progress output of long rollouts)."""
     if not resets or group_size < 1 or num_chunks < 1:
         raise ValueError("need at least one reset, group_size >= 1 and num_chunks >= 1")
     if critics and (isinstance(world_model, SimulatorWorldModel) or not all(
             world_model.config.accepts_critic(c.config) for c in critics)):
         raise ValueError("critics must be regression world models with the learned W's frames, cameras and history")
+    if share_noise and (isinstance(world_model, SimulatorWorldModel) or not world_model.config.generative):
+        raise ValueError("share_noise needs a generative world model (a regression model or the simulator draws none)")
     part = range(len(resets)) if part is None else part
     G, N, M_all = group_size, num_chunks, len(resets) * group_size
     resets, rows = [resets[b] for b in part], slice(part.start * G, part.stop * G)
@@ -362,7 +371,8 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     start = consequence_start(wam, world_model)
     instructions = [r.instruction for r in resets for _ in range(G)]
     goal = world_model.resize(as_video(np.stack([r.goal for r in resets]))[:, 0]).repeat_interleave(G, 0)
-    history = start_history(world_model, resets, G, wam.config.control_hz, generator, (rows, M_all))
+    history = start_history(world_model, resets, G, wam.config.control_hz, generator,
+                            (rows, M_all, G if share_noise else 1))
     obs = ext_obs(history.frames)  # the model world runs at the world model's resolution from the start
     out = {k: [] for k in ("z", "latent", "words", "actions", "obs", "video_c", "video_w", "r_traj", "unc")}
     for _ in range(N):

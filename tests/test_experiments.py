@@ -106,6 +106,8 @@ def test_fidelity_refuses_a_critic_of_another_layout_before_any_work(micro_run, 
     monkeypatch.setattr(experiments, "psnr_table", lambda *a, **k: pytest.fail("PSNR measured before the critic was checked"))
     with pytest.raises(ValueError, match="cannot be .* critic"):
         experiments.fidelity(micro_run, critic="runs/flow")
+    with pytest.raises(ValueError, match="draws no noise to share"):  # a regression model
+        experiments.fidelity(micro_run, wm_noise="group")
 
 
 def test_bench_reports_every_row(micro_run):

@@ -111,20 +111,40 @@ def test_rollout_shapes_determinism_and_batching():
     assert torch.equal(r.z, r2.z) and torch.equal(r.rewards, r2.rewards) and torch.equal(r.probe_eps, r2.probe_eps)
 
 
-@pytest.mark.parametrize("generative", [False, True])
-def test_a_split_of_the_groups_rolls_out_what_the_whole_batch_does(generative):
+@pytest.mark.parametrize("generative, share_noise", [(False, False), (True, False), (True, True)])
+def test_a_split_of_the_groups_rolls_out_what_the_whole_batch_does(generative, share_noise):
     wam, _ = models()
     torch.manual_seed(1)
     wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=generative,
                                               sample_steps=2)).freeze()
     def roll(part):
         return rollout.cross_model_rollout(wam, wm, resets(3), 2, 2, generator=torch.Generator().manual_seed(0),
-                                           num_steps=2, part=part)
+                                           num_steps=2, part=part, share_noise=share_noise)
     whole, parts = roll(None), [roll(range(0, 1)), roll(range(1, 3))]
     for key in ("z", "probe_tau", "probe_eps", "actions", "video_w", "rewards", "r_goal"):
         assert torch.allclose(getattr(whole, key).float(), torch.cat([getattr(p, key) for p in parts]).float(),
                               atol=1e-3), key
     assert not torch.equal(parts[0].z, parts[1].z[:1])  # the parts' noise is their own rows, not a fresh draw
+
+
+def test_shared_noise_gives_a_group_one_draw_per_chunk():
+    wam, _ = models()
+    wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=True,
+                                              sample_steps=2)).freeze()
+    seen, predict = [], wm.predict
+    wm.predict = lambda *a, noise=None, **k: seen.append(noise) or predict(*a, noise=noise, **k)
+    def roll(**kw):
+        return rollout.cross_model_rollout(wam, wm, resets(2), 3, 2, generator=torch.Generator().manual_seed(0),
+                                           num_steps=2, **kw)
+    shared = roll(share_noise=True)
+    for noise in seen:  # [B * G, noise_dim] per chunk: one row per group of 3
+        assert all(torch.equal(noise[m], noise[3 * (m // 3)]) for m in range(6)) and not torch.equal(noise[0], noise[3])
+    assert not torch.equal(seen[0], seen[1])  # a fresh draw for every chunk
+    own = roll()
+    assert not torch.equal(seen[-1][0], seen[-1][1])  # without it each member draws its own
+    assert torch.equal(shared.z[:, :, 0], own.z[:, :, 0]) and not torch.equal(shared.video_w, own.video_w)
+    with pytest.raises(ValueError, match="share_noise needs a generative world model"):
+        rollout.cross_model_rollout(wam, models()[1], resets(), 3, 2, share_noise=True)
 
 
 def test_critics_disagreement_is_subtracted_from_the_reward():

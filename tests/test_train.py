@@ -270,6 +270,9 @@ def test_an_unrolled_world_model_is_chosen_on_its_unrolled_loss_and_kept_apart(t
         replace(MICRO, wm_unroll=2, wm_sample_steps=2).resolved()
     with pytest.raises(ValueError, match="--wm-change-std must be 0 without --wm-sample-steps"):
         replace(MICRO, wm_change_std=0.12).resolved()
+    for other in ({}, {"wm_sample_steps": 2, "world_model": "sim"}):  # nothing to share: refused before any work
+        with pytest.raises(ValueError, match="--wm-noise must be member without a learned generative world model"):
+            replace(MICRO, wm_noise="group", **other).resolved()
 
 
 def test_wilson_interval():
@@ -590,6 +593,10 @@ def test_a_generative_world_model_is_reused_at_other_sampling_steps_and_so_are_o
     train.run(replace(cfg, out=str(one), wm_sample_steps=1), init_from=str(first))
     assert os.stat(one / "world_model.pt").st_ino == os.stat(first / "world_model.pt").st_ino == inode  # not retrained
     assert rl_rows(one)[0]["reward"] != rl_rows(first)[0]["reward"]  # RL sampled it in one step
+    shared = tmp_path / "shared"  # --wm-noise is RL's too: the same file, other rewards
+    train.run(replace(cfg, out=str(shared), wm_sample_steps=1, wm_noise="group"), init_from=str(one))
+    assert os.stat(shared / "world_model.pt").st_ino == inode and rl_rows(shared)[0]["reward"] != rl_rows(one)[0]["reward"]
+    assert json.load(open(shared / "stages.json"))["rl"]["wm_noise"] == "group"
     wm = train.load_world_model(replace(cfg, wm_sample_steps=1).resolved(), str(one / "world_model.pt"))
     assert wm.config.sample_steps == 1
     with pytest.raises(ValueError, match=r"was made with --wm-sample-steps > 0: True; this run asks for False"):
