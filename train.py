@@ -115,8 +115,8 @@ class Config:
                               "0.12 on the laptop's play clips)", AT_LEAST_0)
     wm_noise: str = _f("member", "generative world model in RL: member (each trajectory draws its own sampling noise) "
                        "or group (one draw per chunk for a group's G members, so that their consequences differ by "
-                       "their actions alone; not in the paper; it gains 4.9 points on member with the flow over the change, "
-                       "docs/results.md)", one_of("member", "group"))
+                       "their actions alone; not in the paper; it gains 4.9 points on member with the flow over "
+                       "the change, docs/results.md)", one_of("member", "group"))
     wm_arch: str = _f("patch", "world model network: patch (a transformer over patches) or unet (convolutional)",
                       one_of("patch", "unet"))
     wm_patch: int = _f(8, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
