@@ -279,7 +279,7 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
 
 def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int | None = None,
              rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None,
-             wm_noise: str | None = None) -> dict:
+             wm_noise: str | None = None, wm_samples: int | None = None) -> dict:
     """How far a run's world model tracks the simulator (``fidelity.json``): PSNR on the clips of
     the held-out play episodes against copying the last frame (and over the run's N chunks, each
     call from the model's own prediction before, ``psnr_table``'s ``later_calls``), and on
@@ -294,15 +294,18 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     and chunk, its ``reward.disagreement`` with W (as ``--critic`` gives RL), whether that flags the
     rollouts where the classifier on W's prediction is wrong, and how the RL reward ranks the
     truth with and without ``lam_unc`` x disagreement. ``wm_noise`` overrides the run's ``--wm-noise``
-    (group: a generative model's noise shared within each group, as RL would draw it)."""
+    (group: a generative model's noise shared within each group, as RL would draw it) and
+    ``wm_samples`` its ``--wm-samples`` (the reward terms averaged over that many consequences of each
+    chunk; the classifier still judges the first, the rollout's own final frames)."""
     cfg, wm, _ = load_run(run)
-    cfg = replace(cfg, wm_noise=wm_noise or cfg.wm_noise)
+    cfg = replace(cfg, wm_noise=wm_noise or cfg.wm_noise, wm_samples=wm_samples or cfg.wm_samples)
     critics = (load_run(critic)[1],) if critic else ()
     if critics and not wm.config.accepts_critic(critics[0].config):  # refused now, not after the PSNR tables
         raise ValueError(f"{critic}: its world model cannot be {run}'s critic (a regression model with the same "
                          "frames, cameras and history is needed)")
-    if cfg.wm_noise == "group" and not wm.config.generative:
-        raise ValueError(f"{run}: its world model draws no noise to share (--wm-noise group needs a generative one)")
+    if (cfg.wm_noise == "group" or cfg.wm_samples > 1) and not wm.config.generative:
+        raise ValueError(f"{run}: its world model draws no noise to share or to sample again (--wm-noise group and "
+                         "--wm-samples > 1 need a generative one)")
     if sample_steps:
         wm.config.sample_steps = sample_steps
     def held_out_psnr(source):  # the clips of the held-out play episodes of run ``source``
@@ -330,7 +333,8 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
               "for the truth ...", flush=True)
         roll = rollout.cross_model_rollout(wam, wm, resets, group_size, cfg.chunks, generator=torch.Generator().manual_seed(3),
                                            num_steps=cfg.unipc_steps, shift=cfg.shift, critics=critics,
-                                           share_noise=cfg.wm_noise == "group", on_chunk=chunk_progress(policy, cfg.chunks))
+                                           share_noise=cfg.wm_noise == "group", samples=cfg.wm_samples,
+                                           on_chunk=chunk_progress(policy, cfg.chunks))
         print(f"   {policy}: executing the {groups * group_size} rollouts' actions in the simulator ...", flush=True)
         truth, ends = sim_endings(cfg.task, resets, roll.actions, cfg.image_size)
         prob = model_success(clf, roll, resets).numpy()
@@ -373,20 +377,21 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     res["train_s"] = sum(r["seconds"] for r in read_metrics(os.path.join(run, "metrics.jsonl"), "wall")
                          if r["name"] == "world model")
     res["sample_steps"] = wm.config.sample_steps if wm.config.generative else 0
-    res["wm_noise"] = cfg.wm_noise
+    res["wm_noise"], res["wm_samples"] = cfg.wm_noise, cfg.wm_samples
     train.write_json(os.path.join(run, "fidelity.json"), res)
     return res
 
 
 def world_models(runs: list, out: str | None, groups: int = 16, group_size: int = 16, sample_steps=None,
                  rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None,
-                 wm_noise: str | None = None) -> dict:
+                 wm_noise: str | None = None, wm_samples: int | None = None) -> dict:
     """``fidelity`` of several runs' world models in one JSON; the top-level keys are those of the
     run whose world-model settings are train.py's defaults (the model a plain run trains)."""
     default = {k: v for k, v in train.stage_key(train.Config(), "world_model").items() if k.startswith(("wm_", "policy"))}
     models, top = {}, {}
     for run in runs:
-        r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy, clips_from, critic, wm_noise)
+        r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy, clips_from, critic, wm_noise,
+                                   wm_samples)
         if all(run_settings(run)[k] == v for k, v in default.items()):
             top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
                    "copy_psnr_changing_db": r["psnr_copy_last_changed"],
@@ -1314,6 +1319,9 @@ def main(argv=None):
         p.add_argument("--wm-noise", choices=("member", "group"), default=None, help="a generative world model's "
                        "sampling noise: each rollout its own (member) or one per group (group), as train.py's "
                        "--wm-noise (default: each run's own)")
+        p.add_argument("--wm-samples", type=_positive("--wm-samples"), default=None, help="a generative world model's "
+                       "consequences per chunk, the reward terms averaged over them, as train.py's --wm-samples "
+                       "(default: each run's own)")
         p.add_argument("--out", default=None, help="one JSON of all the runs (e.g. results/world_model_laptop.json)")
         a = p.parse_args(rest)
         for run in a.runs + [r for r in (a.clips_from, a.critic) if r]:
@@ -1326,7 +1334,7 @@ def main(argv=None):
                 if {k: run_settings(run)[k] for k in keys} != theirs:
                     p.error(f"--clips-from: {a.clips_from!r} was made with {theirs}, {run!r} is not")
         return world_models(a.runs, a.out, a.groups, a.group_size, a.sample_steps, a.rl_policy, a.clips_from, a.critic,
-                            a.wm_noise)
+                            a.wm_noise, a.wm_samples)
     p = argparse.ArgumentParser(prog=f"experiments.py {cmd}", description=COMMANDS[cmd])
     p.add_argument("--run", required=cmd != "bench", default=None, help="a finished run directory of 'python train.py'"
                    + (" (default: untrained models, no sampler row)" if cmd == "bench" else ""))

@@ -28,6 +28,8 @@ import ur5
 from wam import FLOW_SHIFT, UNIPC_STEPS, Condition, WAMConfig, resize_frames, video_frames
 from world_model import WMConfig
 
+FURTHER_DRAWS = 0x9E3779B97F4A7C15  # mixed into a rollout's seed for the further consequences of ``samples``
+
 
 @dataclass
 class Reset:
@@ -240,12 +242,13 @@ class WorldModelHistory:
         self.poses = torch.as_tensor(poses, dtype=torch.float32, device=world_model.device)[:, None].expand(
             -1, cfg.history_poses, -1)
 
-    def predict(self, actions):
-        """(V^W ``[M, T_w, V, 3, S, S]``, the commanded future poses ``[M, T_w * pose_hz / frame_hz, 7]``)."""
+    def predict(self, actions, generator=None):
+        """(V^W ``[M, T_w, V, 3, S, S]``, the commanded future poses ``[M, T_w * pose_hz / frame_hz, 7]``);
+        a generative model draws from ``generator`` if given, else from the history's own."""
         future = T_a(actions, self.poses[:, -1], self.control_hz, self.world_model.config.pose_hz)
         rows, total, share = self.members
-        noise = draw(self.generator, rows, total, self.world_model.noise_dim, share) \
-            if self.world_model.config.generative else None
+        noise = draw(self.generator if generator is None else generator, rows, total, self.world_model.noise_dim,
+                     share) if self.world_model.config.generative else None
         return self.world_model.predict(self.frames, self.poses, future, noise=noise), future
 
     def advance(self, video: torch.Tensor, future_poses: torch.Tensor) -> None:
@@ -314,6 +317,11 @@ def draw(generator, rows: slice, total: int, dim: int, share: int = 1) -> torch.
     return torch.randn(total // share, dim, generator=generator).repeat_interleave(share, 0)[rows]
 
 
+def mean_over(videos: list, term) -> torch.Tensor:
+    """A reward term averaged over a chunk's sampled consequences (one: the term itself, exactly)."""
+    return torch.stack([term(v) for v in videos]).mean(0)
+
+
 def start_history(world_model, resets, group_size: int, control_hz: float, generator=None, members=None):
     """The world model's side of B * G members sharing each reset (`eq:shared-reset`); a generative
     world model samples with ``generator`` (``members``: see ``WorldModelHistory``)."""
@@ -338,7 +346,7 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
                         num_steps: int = UNIPC_STEPS, shift: float = FLOW_SHIFT, num_probes: int = 4,
                         lam_traj: float = 1.0, lam_goal: float = 1.0, part: range | None = None,
                         critics: tuple = (), lam_unc: float = 0.0, share_noise: bool = False,
-                        on_chunk=None) -> Rollout:
+                        samples: int = 1, on_chunk=None) -> Rollout:
     """Alg. 1 lines 2-10 for B = len(resets) groups of G = ``group_size`` members sharing each reset
     (`eq:shared-reset`), N = ``num_chunks`` chunks: sample (V^C, a, z) with UniPC, predict
     V^W = W(o, T_a(a)), reward, and continue from o' = Ext_obs(V^W) (`eq:model-transition`).
@@ -355,14 +363,24 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     the consequences within a group differ by the members' actions alone, not by W's draws (common
     random numbers for the group-relative advantage). Not in the paper.
 
+    ``samples``: a generative W predicts each chunk S = ``samples`` times from the same history; the
+    chunk's reward terms and the critics' disagreement are averaged over the S consequences, and the
+    first is V^W (the next observation). The further draws come from a generator of their own, seeded
+    from ``generator``'s seed, so that the rollout itself is the one S = 1 gives and only its rewards
+    differ. Not in the paper.
+
     ``on_chunk(n)``, if given, is called after each of the N chunks (progress output of long rollouts)."""
     if not resets or group_size < 1 or num_chunks < 1:
         raise ValueError("need at least one reset, group_size >= 1 and num_chunks >= 1")
     if critics and (isinstance(world_model, SimulatorWorldModel) or not all(
             world_model.config.accepts_critic(c.config) for c in critics)):
         raise ValueError("critics must be regression world models with the learned W's frames, cameras and history")
-    if share_noise and (isinstance(world_model, SimulatorWorldModel) or not world_model.config.generative):
-        raise ValueError("share_noise needs a generative world model (a regression model or the simulator draws none)")
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
+    draws = not isinstance(world_model, SimulatorWorldModel) and world_model.config.generative
+    if (share_noise or samples > 1) and not draws:
+        raise ValueError("share_noise and samples > 1 need a generative world model (a regression model or the "
+                         "simulator draws none)")
     part = range(len(resets)) if part is None else part
     G, N, M_all = group_size, num_chunks, len(resets) * group_size
     resets, rows = [resets[b] for b in part], slice(part.start * G, part.stop * G)
@@ -373,6 +391,7 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     goal = world_model.resize(as_video(np.stack([r.goal for r in resets]))[:, 0]).repeat_interleave(G, 0)
     history = start_history(world_model, resets, G, wam.config.control_hz, generator,
                             (rows, M_all, G if share_noise else 1))
+    further = None if generator is None else torch.Generator().manual_seed(generator.initial_seed() ^ FURTHER_DRAWS)
     obs = ext_obs(history.frames)  # the model world runs at the world model's resolution from the start
     out = {k: [] for k in ("z", "latent", "words", "actions", "obs", "video_c", "video_w", "r_traj", "unc")}
     for _ in range(N):
@@ -380,10 +399,12 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
         z = wam.sample_latent(cond, num_steps=num_steps, shift=shift, noise=draw(generator, rows, M_all, wam.dim))
         video_c, actions = wam.decode(z)
         video_w, future_poses = history.predict(actions)
-        out["r_traj"].append(reward.trajectory_reward(video_c[:, 1:], video_w[:, start:], wam.config.future_frames))
+        videos = [video_w] + [history.predict(actions, further)[0] for _ in range(samples - 1)]
+        out["r_traj"].append(mean_over(videos, lambda v: reward.trajectory_reward(video_c[:, 1:], v[:, start:],
+                                                                                  wam.config.future_frames)))
         if critics:
-            out["unc"].append(reward.disagreement(video_w, [c.predict(history.frames, history.poses, future_poses)
-                                                            for c in critics]))
+            seen = [c.predict(history.frames, history.poses, future_poses) for c in critics]
+            out["unc"].append(mean_over(videos, lambda v: reward.disagreement(v, seen)))
         for k, v in (("z", z), ("latent", cond.latent), ("words", cond.words), ("actions", actions), ("obs", obs),
                      ("video_c", video_c.round().to(torch.uint8)), ("video_w", video_w.round().to(torch.uint8))):
             out[k].append(v)
@@ -392,7 +413,7 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
         if on_chunk is not None:
             on_chunk(len(out["z"]))
     r_traj = torch.stack(out["r_traj"], 1).reshape(B, G, N)
-    r_goal = reward.goal_reward(video_w[:, -1], goal).reshape(B, G)
+    r_goal = mean_over(videos, lambda v: reward.goal_reward(v[:, -1], goal)).reshape(B, G)  # the last chunk's S
     rewards = reward.combined_reward(r_traj, r_goal, lam_traj, lam_goal)
     unc = torch.stack(out["unc"], 1).reshape(B, G, N) if critics else None
     rewards = rewards if unc is None else rewards - lam_unc * unc

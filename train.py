@@ -117,6 +117,9 @@ class Config:
                        "or group (one draw per chunk for a group's G members, so that their consequences differ by "
                        "their actions alone; not in the paper; it gains 4.9 points on member with the flow over "
                        "the change, docs/results.md)", one_of("member", "group"))
+    wm_samples: int = _f(1, "generative world model in RL: each chunk's reward averaged over S sampled consequences of "
+                         "its actions from the same history (the first becomes the next observation; not in the "
+                         "paper)", AT_LEAST_1)
     wm_arch: str = _f("patch", "world model network: patch (a transformer over patches) or unet (convolutional)",
                       one_of("patch", "unet"))
     wm_patch: int = _f(8, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
@@ -208,9 +211,10 @@ class Config:
             _bad("wm_unroll", cfg.wm_unroll, "1 with --wm-sample-steps > 0 (a generative model is not unrolled)")
         if cfg.wm_change_std and not cfg.wm_sample_steps:
             _bad("wm_change_std", cfg.wm_change_std, "0 without --wm-sample-steps (it sets a generative model's flow)")
-        if cfg.wm_noise == "group" and (not cfg.wm_sample_steps or cfg.world_model == "sim"):
-            _bad("wm_noise", cfg.wm_noise, "member without a learned generative world model (--wm-sample-steps > 0: "
-                 "nothing else draws noise)")
+        for name, plain in (("wm_noise", "member"), ("wm_samples", 1)):
+            if getattr(cfg, name) != plain and (not cfg.wm_sample_steps or cfg.world_model == "sim"):
+                _bad(name, getattr(cfg, name), f"{plain} without a learned generative world model "
+                     "(--wm-sample-steps > 0: nothing else draws noise)")
         cfg.device = str(parallel.device(cfg.device) or _bad(
             "device", cfg.device, "auto, cpu, or cuda / cuda:N where torch sees that CUDA device"))
         try:  # the models' own checks (patch, heads), before any work
@@ -526,6 +530,7 @@ def rl_iteration(cfg: Config, wam, world_model, resets: list, opt, it: int, reus
                                        num_steps=cfg.unipc_steps, shift=cfg.shift, num_probes=cfg.probes,
                                        lam_traj=cfg.lambdas[0], lam_goal=cfg.lambdas[1], critics=critics,
                                        lam_unc=cfg.lam_unc, share_noise=cfg.wm_noise == "group",
+                                       samples=cfg.wm_samples,
                                        part=(part := parallel.share(cfg.groups)))
     t1 = time.time()
     returns = parallel.cat(reward.suffix_returns(roll.rewards, cfg.gamma))  # all groups: --adv-scale batch spans them
@@ -703,7 +708,7 @@ STAGES = {
                      "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",
                      "rl_lr_schedule", "iterations", "max_grad_norm", "max_log_ratio", "target_kl", "stop_cfm_growth",
                      "lam_demo", "reward", "lam_traj", "lam_goal", "unipc_steps", "shift", "critic", "lam_unc",
-                     "wm_sample_steps", "wm_noise"),
+                     "wm_sample_steps", "wm_noise", "wm_samples"),
            ("sft", "world_model")),
 }
 MANIFEST = "stages.json"  # stage -> the settings that made its file

@@ -108,6 +108,8 @@ def test_fidelity_refuses_a_critic_of_another_layout_before_any_work(micro_run, 
         experiments.fidelity(micro_run, critic="runs/flow")
     with pytest.raises(ValueError, match="draws no noise to share"):  # a regression model
         experiments.fidelity(micro_run, wm_noise="group")
+    with pytest.raises(ValueError, match="draws no noise to share or to sample again"):
+        experiments.fidelity(micro_run, wm_samples=2)
 
 
 def test_bench_reports_every_row(micro_run):

@@ -111,15 +111,16 @@ def test_rollout_shapes_determinism_and_batching():
     assert torch.equal(r.z, r2.z) and torch.equal(r.rewards, r2.rewards) and torch.equal(r.probe_eps, r2.probe_eps)
 
 
-@pytest.mark.parametrize("generative, share_noise", [(False, False), (True, False), (True, True)])
-def test_a_split_of_the_groups_rolls_out_what_the_whole_batch_does(generative, share_noise):
+@pytest.mark.parametrize("generative, share_noise, samples", [(False, False, 1), (True, False, 1), (True, True, 1),
+                                                               (True, False, 2)])
+def test_a_split_of_the_groups_rolls_out_what_the_whole_batch_does(generative, share_noise, samples):
     wam, _ = models()
     torch.manual_seed(1)
     wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=generative,
                                               sample_steps=2)).freeze()
     def roll(part):
         return rollout.cross_model_rollout(wam, wm, resets(3), 2, 2, generator=torch.Generator().manual_seed(0),
-                                           num_steps=2, part=part, share_noise=share_noise)
+                                           num_steps=2, part=part, share_noise=share_noise, samples=samples)
     whole, parts = roll(None), [roll(range(0, 1)), roll(range(1, 3))]
     for key in ("z", "probe_tau", "probe_eps", "actions", "video_w", "rewards", "r_goal"):
         assert torch.allclose(getattr(whole, key).float(), torch.cat([getattr(p, key) for p in parts]).float(),
@@ -143,8 +144,48 @@ def test_shared_noise_gives_a_group_one_draw_per_chunk():
     own = roll()
     assert not torch.equal(seen[-1][0], seen[-1][1])  # without it each member draws its own
     assert torch.equal(shared.z[:, :, 0], own.z[:, :, 0]) and not torch.equal(shared.video_w, own.video_w)
-    with pytest.raises(ValueError, match="share_noise needs a generative world model"):
+    with pytest.raises(ValueError, match="share_noise and samples > 1 need a generative world model"):
         rollout.cross_model_rollout(wam, models()[1], resets(), 3, 2, share_noise=True)
+
+
+def test_samples_average_the_reward_over_further_draws_and_the_first_is_the_observation():
+    wam, _ = models()
+    wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=True,
+                                              sample_steps=2))
+    with torch.no_grad():  # weights large enough that the draws part visibly
+        for p in wm.parameters():
+            p.normal_(0, 0.05)
+    wm, other = wm.freeze(), models(seed=1)[1]
+    seen, decoded = [], []
+    predict, decode = wm.predict, wam.decode
+    wm.predict = lambda *a, **k: seen.append(predict(*a, **k)) or seen[-1]
+    wam.decode = lambda z: decoded.append(decode(z)) or decoded[-1]
+    def roll(**kw):
+        seen.clear(), decoded.clear()
+        return rollout.cross_model_rollout(wam, wm, resets(), 3, 2, generator=torch.Generator().manual_seed(0),
+                                           num_steps=2, critics=(other,), **kw)
+    one = roll()
+    three = roll(samples=3)
+    assert len(seen) == 6 and not torch.equal(seen[0], seen[1])  # three draws of each chunk
+    for key in ("z", "actions", "video_w"):  # the first is V^W, and the rollout is the one S = 1 gives
+        assert torch.equal(getattr(three, key), getattr(one, key)), key
+    video_c = decoded[0][0][:, 1:]
+    start = rollout.consequence_start(wam, wm)
+    expect = torch.stack([reward.trajectory_reward(video_c, v[:, start:], wam.config.future_frames)
+                          for v in seen[:3]]).mean(0)
+    assert torch.allclose(three.r_traj[..., 0].flatten(), expect)
+    assert not torch.allclose(one.r_traj[..., 0].flatten(), expect)
+    goal = wm.resize(rollout.as_video(np.stack([r.goal for r in resets()]))[:, 0]).repeat_interleave(3, 0)
+    expect = torch.stack([reward.goal_reward(v[:, -1], goal) for v in seen[3:]]).mean(0)  # the last chunk's
+    assert torch.allclose(three.r_goal.flatten(), expect)
+    critic, _ = rollout.start_history(other, resets(), 3, wam.config.control_hz).predict(
+        three.actions[:, :, 0].flatten(0, 1))
+    expect = torch.stack([reward.disagreement(v, [critic]) for v in seen[:3]]).mean(0)
+    assert torch.allclose(three.disagreement[..., 0].flatten(), expect, rtol=1e-4)
+    with pytest.raises(ValueError, match="samples > 1 need a generative world model"):
+        rollout.cross_model_rollout(wam, models()[1], resets(), 3, 1, samples=2)
+    with pytest.raises(ValueError, match="samples must be >= 1"):
+        rollout.cross_model_rollout(wam, wm, resets(), 3, 1, samples=0)
 
 
 def test_critics_disagreement_is_subtracted_from_the_reward():

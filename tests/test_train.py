@@ -273,6 +273,8 @@ def test_an_unrolled_world_model_is_chosen_on_its_unrolled_loss_and_kept_apart(t
     for other in ({}, {"wm_sample_steps": 2, "world_model": "sim"}):  # nothing to share: refused before any work
         with pytest.raises(ValueError, match="--wm-noise must be member without a learned generative world model"):
             replace(MICRO, wm_noise="group", **other).resolved()
+        with pytest.raises(ValueError, match="--wm-samples must be 1 without a learned generative world model"):
+            replace(MICRO, wm_samples=2, **other).resolved()
 
 
 def test_wilson_interval():
@@ -597,6 +599,11 @@ def test_a_generative_world_model_is_reused_at_other_sampling_steps_and_so_are_o
     train.run(replace(cfg, out=str(shared), wm_sample_steps=1, wm_noise="group"), init_from=str(one))
     assert os.stat(shared / "world_model.pt").st_ino == inode and rl_rows(shared)[0]["reward"] != rl_rows(one)[0]["reward"]
     assert json.load(open(shared / "stages.json"))["rl"]["wm_noise"] == "group"
+    averaged = tmp_path / "averaged"  # and so is --wm-samples
+    train.run(replace(cfg, out=str(averaged), wm_sample_steps=1, wm_samples=2), init_from=str(one))
+    assert os.stat(averaged / "world_model.pt").st_ino == inode
+    assert rl_rows(averaged)[0]["reward"] != rl_rows(one)[0]["reward"]
+    assert json.load(open(averaged / "stages.json"))["rl"]["wm_samples"] == 2
     wm = train.load_world_model(replace(cfg, wm_sample_steps=1).resolved(), str(one / "world_model.pt"))
     assert wm.config.sample_steps == 1
     with pytest.raises(ValueError, match=r"was made with --wm-sample-steps > 0: True; this run asks for False"):
