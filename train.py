@@ -119,7 +119,8 @@ class Config:
                        "the change, docs/results.md)", one_of("member", "group"))
     wm_samples: int = _f(1, "generative world model in RL: each chunk's reward averaged over S sampled consequences of "
                          "its actions from the same history (the first becomes the next observation; not in the "
-                         "paper)", AT_LEAST_1)
+                         "paper; at 4 the reward's ranking of the truth moves by under 0.04 either way, "
+                         "docs/results.md)", AT_LEAST_1)
     wm_arch: str = _f("patch", "world model network: patch (a transformer over patches) or unet (convolutional)",
                       one_of("patch", "unet"))
     wm_patch: int = _f(8, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
