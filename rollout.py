@@ -2,8 +2,8 @@
 
 Paper section: Closed-Loop Cross-Model Rollout (T_a, Ext_obs `eq:model-transition`, shared resets
 `eq:shared-reset`; Alg. 1 lines 2-10). Every chunk is one batched WAM sample for all B*G members
-and one batched world-model call; the imagined video V^C is only ever a reward target, the next
-observation always comes from the consequence video V^W.
+and one batched world-model call (S of them with ``samples``); the imagined video V^C is only ever
+a reward target, the next observation always comes from the consequence video V^W.
 
 Time inside a chunk (of H_a control steps at the WAM's ``control_hz``): the WAM's H_v imagined
 frames lie at ``wam.video_times()`` control steps, the world model's T_w frames at
@@ -366,8 +366,8 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     ``samples``: a generative W predicts each chunk S = ``samples`` times from the same history; the
     chunk's reward terms and the critics' disagreement are averaged over the S consequences, and the
     first is V^W (the next observation). The further draws come from a generator of their own, seeded
-    from ``generator``'s seed, so that the rollout itself is the one S = 1 gives and only its rewards
-    differ. Not in the paper.
+    from ``generator``'s seed (and are shared within a group as the first is, with ``share_noise``),
+    so that the rollout itself is the one S = 1 gives and only its rewards differ. Not in the paper.
 
     ``on_chunk(n)``, if given, is called after each of the N chunks (progress output of long rollouts)."""
     if not resets or group_size < 1 or num_chunks < 1:
