@@ -242,14 +242,18 @@ class WorldModelHistory:
         self.poses = torch.as_tensor(poses, dtype=torch.float32, device=world_model.device)[:, None].expand(
             -1, cfg.history_poses, -1)
 
-    def predict(self, actions, generator=None):
-        """(V^W ``[M, T_w, V, 3, S, S]``, the commanded future poses ``[M, T_w * pose_hz / frame_hz, 7]``);
-        a generative model draws from ``generator`` if given, else from the history's own."""
+    def predict(self, actions):
+        """(V^W ``[M, T_w, V, 3, S, S]``, the commanded future poses ``[M, T_w * pose_hz / frame_hz, 7]``)."""
         future = T_a(actions, self.poses[:, -1], self.control_hz, self.world_model.config.pose_hz)
+        return self.consequence(future), future
+
+    def consequence(self, future, generator=None) -> torch.Tensor:
+        """V^W of the commanded ``future`` poses from this history; a generative model draws from
+        ``generator`` if given (a further sample of the same chunk), else from the history's own."""
         rows, total, share = self.members
         noise = draw(self.generator if generator is None else generator, rows, total, self.world_model.noise_dim,
                      share) if self.world_model.config.generative else None
-        return self.world_model.predict(self.frames, self.poses, future, noise=noise), future
+        return self.world_model.predict(self.frames, self.poses, future, noise=noise)
 
     def advance(self, video: torch.Tensor, future_poses: torch.Tensor) -> None:
         self.frames = self.world_model.next_frames(self.frames, video)
@@ -399,7 +403,7 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
         z = wam.sample_latent(cond, num_steps=num_steps, shift=shift, noise=draw(generator, rows, M_all, wam.dim))
         video_c, actions = wam.decode(z)
         video_w, future_poses = history.predict(actions)
-        videos = [video_w] + [history.predict(actions, further)[0] for _ in range(samples - 1)]
+        videos = [video_w] + [history.consequence(future_poses, further) for _ in range(samples - 1)]
         out["r_traj"].append(mean_over(videos, lambda v: reward.trajectory_reward(video_c[:, 1:], v[:, start:],
                                                                                   wam.config.future_frames)))
         if critics:
