@@ -277,7 +277,7 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
     return {**out[0], "clips": len(data), **({"later_calls": out[1:]} if calls > 1 else {})}
 
 
-def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int | None = None,
+def fidelity(run: str, *, groups: int = 16, group_size: int = 16, sample_steps: int | None = None,
              rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None,
              wm_noise: str | None = None, wm_samples: int | None = None) -> dict:
     """How far a run's world model tracks the simulator (``fidelity.json``): PSNR on the clips of
@@ -382,16 +382,14 @@ def fidelity(run: str, groups: int = 16, group_size: int = 16, sample_steps: int
     return res
 
 
-def world_models(runs: list, out: str | None, groups: int = 16, group_size: int = 16, sample_steps=None,
-                 rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None,
-                 wm_noise: str | None = None, wm_samples: int | None = None) -> dict:
-    """``fidelity`` of several runs' world models in one JSON; the top-level keys are those of the
-    run whose world-model settings are train.py's defaults (the model a plain run trains)."""
+def world_models(runs: list, out: str | None, **options) -> dict:
+    """``fidelity`` of several runs' world models in one JSON (``options``: fidelity's keywords); the
+    top-level keys are those of the run whose world-model settings are train.py's defaults (the
+    model a plain run trains)."""
     default = {k: v for k, v in train.stage_key(train.Config(), "world_model").items() if k.startswith(("wm_", "policy"))}
     models, top = {}, {}
     for run in runs:
-        r = models[run] = fidelity(run, groups, group_size, sample_steps, rl_policy, clips_from, critic, wm_noise,
-                                   wm_samples)
+        r = models[run] = fidelity(run, **options)
         if all(run_settings(run)[k] == v for k, v in default.items()):
             top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
                    "copy_psnr_changing_db": r["psnr_copy_last_changed"],
@@ -1333,8 +1331,9 @@ def main(argv=None):
             for run in a.runs:
                 if {k: run_settings(run)[k] for k in keys} != theirs:
                     p.error(f"--clips-from: {a.clips_from!r} was made with {theirs}, {run!r} is not")
-        return world_models(a.runs, a.out, a.groups, a.group_size, a.sample_steps, a.rl_policy, a.clips_from, a.critic,
-                            a.wm_noise, a.wm_samples)
+        return world_models(a.runs, a.out, groups=a.groups, group_size=a.group_size, sample_steps=a.sample_steps,
+                            rl_policy=a.rl_policy, clips_from=a.clips_from, critic=a.critic, wm_noise=a.wm_noise,
+                            wm_samples=a.wm_samples)
     p = argparse.ArgumentParser(prog=f"experiments.py {cmd}", description=COMMANDS[cmd])
     p.add_argument("--run", required=cmd != "bench", default=None, help="a finished run directory of 'python train.py'"
                    + (" (default: untrained models, no sampler row)" if cmd == "bench" else ""))
