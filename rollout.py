@@ -18,6 +18,7 @@ then ``advance``), so rewards, Ext_obs, advantages and FPO never know which one 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -223,6 +224,14 @@ def as_video(images: np.ndarray) -> torch.Tensor:
     return torch.as_tensor(images).permute(0, 1, 4, 2, 3)[:, None].float()
 
 
+class Members(NamedTuple):
+    """The members one history holds: ``rows`` of ``total`` (a process of parallel.py holds a block),
+    and ``share`` consecutive members drawing one noise (a group's G with ``share_noise``; see ``draw``)."""
+    rows: slice
+    total: int
+    share: int = 1
+
+
 class WorldModelHistory:
     """The world model's side of M trajectories: the image and pose histories that it keeps within
     a rollout (the paper omits them "for brevity"), advanced after every chunk.
@@ -234,10 +243,10 @@ class WorldModelHistory:
     """
 
     def __init__(self, world_model, images: np.ndarray, poses, control_hz: float, generator=None,
-                 members: tuple | None = None):
+                 members: Members | None = None):
         cfg = world_model.config
         self.world_model, self.control_hz, self.generator = world_model, control_hz, generator
-        self.members = members or (slice(None), len(images), 1)  # (these rows, of how many, sharing): see `draw`
+        self.members = members or Members(slice(None), len(images))
         self.frames = world_model.resize(as_video(images)).expand(-1, 1 + cfg.history_frames, -1, -1, -1, -1)
         self.poses = torch.as_tensor(poses, dtype=torch.float32, device=world_model.device)[:, None].expand(
             -1, cfg.history_poses, -1)
@@ -250,9 +259,9 @@ class WorldModelHistory:
     def consequence(self, future, generator=None) -> torch.Tensor:
         """V^W of the commanded ``future`` poses from this history; a generative model draws from
         ``generator`` if given (a further sample of the same chunk), else from the history's own."""
-        rows, total, share = self.members
-        noise = draw(self.generator if generator is None else generator, rows, total, self.world_model.noise_dim,
-                     share) if self.world_model.config.generative else None
+        m = self.members
+        noise = draw(self.generator if generator is None else generator, m.rows, m.total, self.world_model.noise_dim,
+                     m.share) if self.world_model.config.generative else None
         return self.world_model.predict(self.frames, self.poses, future, noise=noise)
 
     def advance(self, video: torch.Tensor, future_poses: torch.Tensor) -> None:
@@ -326,9 +335,10 @@ def mean_over(videos: list, term) -> torch.Tensor:
     return torch.stack([term(v) for v in videos]).mean(0)
 
 
-def start_history(world_model, resets, group_size: int, control_hz: float, generator=None, members=None):
+def start_history(world_model, resets, group_size: int, control_hz: float, generator=None,
+                  members: Members | None = None):
     """The world model's side of B * G members sharing each reset (`eq:shared-reset`); a generative
-    world model samples with ``generator`` (``members``: see ``WorldModelHistory``)."""
+    world model samples with ``generator`` for ``members`` (default all, each its own noise)."""
     if isinstance(world_model, SimulatorWorldModel):
         return SimulatorHistory(world_model, resets, group_size)
     return WorldModelHistory(world_model, np.repeat(np.stack([r.images for r in resets]), group_size, 0),
@@ -394,7 +404,7 @@ def cross_model_rollout(wam, world_model, resets, group_size: int, num_chunks: i
     instructions = [r.instruction for r in resets for _ in range(G)]
     goal = world_model.resize(as_video(np.stack([r.goal for r in resets]))[:, 0]).repeat_interleave(G, 0)
     history = start_history(world_model, resets, G, wam.config.control_hz, generator,
-                            (rows, M_all, G if share_noise else 1))
+                            Members(rows, M_all, G if share_noise else 1))
     further = None if generator is None else torch.Generator().manual_seed(generator.initial_seed() ^ FURTHER_DRAWS)
     obs = ext_obs(history.frames)  # the model world runs at the world model's resolution from the start
     out = {k: [] for k in ("z", "latent", "words", "actions", "obs", "video_c", "video_w", "r_traj", "unc")}
