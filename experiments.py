@@ -250,6 +250,7 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
     se = np.zeros((calls, 4))  # per call: model, copy, model where changed, copy where changed
     n, n_changed = np.zeros(calls), np.zeros(calls)
     g = torch.Generator().manual_seed(0)  # a generative world model's sampling noise
+    start, every = time.time(), max(1, math.ceil(len(data) / batch / 10))  # about ten progress lines
     with torch.no_grad():
         for s in range(0, len(data), batch):
             idx, images = np.arange(s, min(s + batch, len(data))), None
@@ -266,6 +267,9 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
                     se[k, 2 + j] += err[moving].sum().item()
                 n[k] += b["target"].numel()
                 n_changed[k] += int(moving.sum())
+            if (s // batch + 1) % every == 0 or idx[-1] + 1 == len(data):
+                print(f"   PSNR: {idx[-1] + 1}/{len(data)} clips x {calls} calls, "
+                      f"{train._eta(start, idx[-1] + 1, len(data))}", flush=True)
 
     def to_psnr(e, count):
         return None if count == 0 else math.inf if e == 0 else 10 * math.log10(255.0**2 * count / e)

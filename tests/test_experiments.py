@@ -30,6 +30,14 @@ def test_psnr_table_against_the_copy_baseline():
     assert res["changed_fraction"] == 0 and res["psnr_model_changed"] is None
 
 
+def test_psnr_table_reports_progress_up_to_every_clip(capsys):
+    data = rollout.Chunks([fake_episode(30, s) for s in range(2)], WAMConfig(), WMConfig(image_size=16))
+    wm = ActionConditionedWorldModel(train.Config(latent_size=16).wm_config())
+    experiments.psnr_table(wm, data, batch=1)
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "PSNR:" in ln]
+    assert 1 < len(lines) <= 11 and f"{len(data)}/{len(data)} clips" in lines[-1]
+
+
 def test_later_calls_feed_the_model_its_own_prediction():
     eps = [fake_episode(30, s) for s in range(2)]
     for ep in eps:
