@@ -542,22 +542,24 @@ Q2_ARMS = ("sft", "rl_learned", "rl_sim", "action_only")
 
 def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | None = None, arms=Q2_ARMS) -> dict:
     """Q2, Tables I and II, three arms on the same held-out seeds: SFT, RL with the learned world
-    model, RL with the simulator as world model (the same RL settings), and the action-only flow
-    policy trained on the same demonstrations; one run directory per arm and training seed (runs
-    after the first share its demonstrations, play data and world model, as a pretrained world
-    model is shared; the first may start from ``init_from``'s matching stages). ``arms`` picks a
-    subset (e.g. SFT and RL for another world model). Per-trial outcomes go to ``results``
-    (``results/q2_<task>.json``)."""
+    model, RL with the simulator as world model (the same RL settings less ``--critic``: the
+    simulator has no errors for a critic to flag), and the action-only flow policy trained on the
+    same demonstrations; one run directory per arm and training seed (runs after the first share
+    its demonstrations, play data and world model, as a pretrained world model is shared).
+    ``init_from`` (comma-separated runs; ``{seed}`` in a path stands for the training seed) gives
+    every seed's runs matching stages to start from first, e.g. finished runs of both arms, which
+    are then only evaluated. ``arms`` picks a subset (e.g. SFT and RL for another world model).
+    Per-trial outcomes go to ``results`` (``results/q2_<task>.json``)."""
     per_arm, first = {arm: {} for arm in arms}, os.path.join(out, f"seed{seeds[0]}")
     keep = ("outcomes", "control_steps")
     for s in seeds:
-        learned = os.path.join(out, f"seed{s}")
+        learned, mine = os.path.join(out, f"seed{s}"), (init_from or "").replace("{seed}", str(s))
         res = train.run(replace(cfg, seed=s, out=learned, world_model="learned"), resume=True,
-                        init_from=first if s != seeds[0] else init_from)["eval"]
+                        init_from=",".join(d for d in (mine, first if s != seeds[0] else "") if d) or None)["eval"]
         got = {"sft": res["sft"], "rl_learned": res["rl"]}
         if "rl_sim" in arms:
-            got["rl_sim"] = train.run(replace(cfg, seed=s, out=learned + "_sim", world_model="sim"), resume=True,
-                                      init_from=learned)["eval"]["rl"]
+            got["rl_sim"] = train.run(replace(cfg, seed=s, out=learned + "_sim", world_model="sim", critic=""),
+                                      resume=True, init_from=",".join(d for d in (learned, mine) if d))["eval"]["rl"]
         if "action_only" in arms:
             base = train.Config(**json.load(open(os.path.join(learned, "config.json"))))
             if not os.path.exists(os.path.join(learned, "action_only.pt")):
@@ -1214,12 +1216,14 @@ def main(argv=None):
         p = train.config_parser("experiments.py q2", COMMANDS[cmd] + ". Takes every flag of train.py.")
         p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default 0 1 2)")
         p.add_argument("--results", default=None, help="per-trial outcomes (default results/q2_<task>.json)")
-        p.add_argument("--init-from", default=None, metavar="DIR[,DIR...]", help="runs whose matching stages the "
-                       "first seed starts from (e.g. an SFT model; each stage from the first directory that has it)")
+        p.add_argument("--init-from", default=None, metavar="DIR[,DIR...]", help="runs whose matching stages every "
+                       "seed starts from ({seed} in a path stands for the seed, e.g. runs/a/seed{seed},runs/b/seed{seed} "
+                       "with finished runs of both RL arms; each stage from the first directory that has it)")
         p.add_argument("--arms", nargs="+", choices=Q2_ARMS, default=list(Q2_ARMS),
                        help="the arms to run (default all; sft and rl_learned come from one run)")
         a = p.parse_args(rest)
-        train.check_init_from(p, a.init_from)
+        for seed in a.seeds:
+            train.check_init_from(p, a.init_from and a.init_from.replace("{seed}", str(seed)))
         try:
             cfg = train.config_from(a).resolved()
         except ValueError as err:

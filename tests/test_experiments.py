@@ -293,6 +293,16 @@ def test_q2_writes_three_arms_per_trial(tmp_path):
     # a subset of the arms reuses the finished runs and reports the same trials
     subset = experiments.q2(cfg, [0, 1], cfg.out, str(tmp_path / "q2_subset.json"), arms=("sft", "rl_learned"))
     assert set(subset["arms"]) == {"sft", "rl_learned"} and subset["arms"]["sft"] == saved["arms"]["sft"]
+    # each seed from its own finished runs ({seed}); with a critic the learned arm's RL is new, while
+    # the simulator's arm, which takes no critic, is the finished one, only evaluated again
+    again = replace(cfg, out=str(tmp_path / "q2b"), critic=str(q2 / "seed0" / "world_model.pt"))
+    other = experiments.q2(again, [0, 1], again.out, str(tmp_path / "q2b.json"),
+                           init_from=f"{q2}/seed{{seed}},{q2}/seed{{seed}}_sim", arms=("sft", "rl_learned", "rl_sim"))
+    for run in ("seed1", "seed1_sim"):
+        assert os.stat(tmp_path / "q2b" / run / "sft.pt").st_ino == os.stat(q2 / "seed1" / "sft.pt").st_ino
+    assert os.stat(tmp_path / "q2b" / "seed1_sim" / "rl.pt").st_ino == os.stat(q2 / "seed1_sim" / "rl.pt").st_ino
+    assert os.stat(tmp_path / "q2b" / "seed1" / "rl.pt").st_ino != os.stat(q2 / "seed1" / "rl.pt").st_ino
+    assert other["arms"]["rl_sim"] == saved["arms"]["rl_sim"] and other["arms"]["sft"] == saved["arms"]["sft"]
     # a run made before a field existed is read at that field's default
     older = json.load(open(q2 / "seed0_sim" / "config.json"))
     del older["wm_patch"]
