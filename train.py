@@ -721,7 +721,9 @@ def stage_key(cfg: Config, stage: str) -> dict:
     _, own, upstream = STAGES[stage]
     moot = {"lam_unc": not cfg.critic, "iterations": cfg.rl_lr_schedule == "constant"}  # a longer run extends a constant one
     key = {name: getattr(cfg, name) for name in own if not moot.get(name)}
-    for up in (u for u in upstream if u != "policy" or cfg.policy_episodes):  # no policy data: no SFT upstream
+    # no policy data: no SFT model upstream of W; the simulator as world model: no learned W upstream of RL
+    moot_up = {"policy": not cfg.policy_episodes, "world_model": cfg.world_model == "sim"}
+    for up in (u for u in upstream if not moot_up.get(u)):
         key.update(stage_key(cfg, up))
     return dict(sorted(key.items()))
 

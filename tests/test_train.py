@@ -463,6 +463,14 @@ def test_stop_cfm_growth_keeps_the_policy_before_the_iteration_past_it_and_resum
     assert len(rl_rows(tmp_path / "stop")) == 2 and (tmp_path / "stop" / "rl.pt").read_bytes() == before
 
 
+def test_rl_with_the_simulator_is_keyed_without_the_learned_world_model():
+    key = lambda **kw: train.stage_key(replace(MICRO, **kw), "rl")  # noqa: E731
+    assert key(wm_arch="unet") != key() and key(policy_episodes=4) != key()
+    sim = key(world_model="sim")
+    assert sim == key(world_model="sim", wm_arch="unet", wm_steps=7, play_episodes=3, policy_episodes=4)
+    assert sim != key(world_model="sim", seed=1) and "sft_steps" in sim and "play_episodes" not in sim
+
+
 def test_critics_are_comma_separated_and_their_weight_is_keyed_only_with_one(finished, tmp_path):
     key = lambda **kw: train.stage_key(replace(MICRO, **kw), "rl")  # noqa: E731
     assert key(lam_unc=5.0) == key() and key(critic="c.pt", lam_unc=5.0) != key(critic="c.pt")
