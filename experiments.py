@@ -540,6 +540,11 @@ def pooled(per_seed: dict) -> dict:
 Q2_ARMS = ("sft", "rl_learned", "rl_sim", "action_only")
 
 
+def for_seed(init_from: str | None, seed: int) -> str:
+    """q2's ``--init-from`` for one training seed: ``{seed}`` in it stands for the seed."""
+    return (init_from or "").replace("{seed}", str(seed))
+
+
 def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | None = None, arms=Q2_ARMS) -> dict:
     """Q2, Tables I and II, three arms on the same held-out seeds: SFT, RL with the learned world
     model, RL with the simulator as world model (the same RL settings less ``--critic``: the
@@ -553,7 +558,7 @@ def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | 
     per_arm, first = {arm: {} for arm in arms}, os.path.join(out, f"seed{seeds[0]}")
     keep = ("outcomes", "control_steps")
     for s in seeds:
-        learned, mine = os.path.join(out, f"seed{s}"), (init_from or "").replace("{seed}", str(s))
+        learned, mine = os.path.join(out, f"seed{s}"), for_seed(init_from, s)
         res = train.run(replace(cfg, seed=s, out=learned, world_model="learned"), resume=True,
                         init_from=",".join(d for d in (mine, first if s != seeds[0] else "") if d) or None)["eval"]
         got = {"sft": res["sft"], "rl_learned": res["rl"]}
@@ -1223,7 +1228,7 @@ def main(argv=None):
                        help="the arms to run (default all; sft and rl_learned come from one run)")
         a = p.parse_args(rest)
         for seed in a.seeds:
-            train.check_init_from(p, a.init_from and a.init_from.replace("{seed}", str(seed)))
+            train.check_init_from(p, for_seed(a.init_from, seed))
         try:
             cfg = train.config_from(a).resolved()
         except ValueError as err:
