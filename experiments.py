@@ -267,9 +267,10 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
                     se[k, 2 + j] += err[moving].sum().item()
                 n[k] += b["target"].numel()
                 n_changed[k] += int(moving.sum())
-            if (s // batch + 1) % every == 0 or idx[-1] + 1 == len(data):
-                print(f"   PSNR: {idx[-1] + 1}/{len(data)} clips x {calls} calls, "
-                      f"{train._eta(start, idx[-1] + 1, len(data))}", flush=True)
+            done = idx[-1] + 1
+            if (s // batch + 1) % every == 0 or done == len(data):
+                print(f"   PSNR: {done}/{len(data)} clips x {calls} calls, {train._eta(start, done, len(data))}",
+                      flush=True)
 
     def to_psnr(e, count):
         return None if count == 0 else math.inf if e == 0 else 10 * math.log10(255.0**2 * count / e)
@@ -560,7 +561,7 @@ def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | 
     for s in seeds:
         learned, mine = os.path.join(out, f"seed{s}"), for_seed(init_from, s)
         res = train.run(replace(cfg, seed=s, out=learned, world_model="learned"), resume=True,
-                        init_from=",".join(d for d in (mine, first if s != seeds[0] else "") if d) or None)["eval"]
+                        init_from=",".join(d for d in (mine, first if s != seeds[0] else "") if d))["eval"]
         got = {"sft": res["sft"], "rl_learned": res["rl"]}
         if "rl_sim" in arms:
             got["rl_sim"] = train.run(replace(cfg, seed=s, out=learned + "_sim", world_model="sim", critic=""),
