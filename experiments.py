@@ -42,14 +42,14 @@ from world_model import ActionConditionedWorldModel
 
 def load_run(run: str):
     """(Config, frozen world model, training demonstrations) of a finished run directory."""
-    cfg = train.Config(**json.load(open(os.path.join(run, "config.json"))))
+    cfg = train.Config(**run_settings(run))
     wm = train.load_world_model(cfg, os.path.join(run, "world_model.pt"))
     return cfg, wm, train.split(ur5.load_episodes(os.path.join(run, "demos.npz")))[0]
 
 
 def run_settings(run: str) -> dict:
-    """A run's config.json as a dict; a field it lacks came later, at the default it had then: today's."""
-    return {**asdict(train.Config()), **json.load(open(os.path.join(run, "config.json")))}
+    """A run's config.json as a dict; a field it lacks came later, at the value it had then (train.recorded)."""
+    return train.recorded(json.load(open(os.path.join(run, "config.json"))))
 
 
 def save_json(path: str, obj) -> None:
@@ -150,7 +150,7 @@ def classifier(run: str, steps: int = 1500) -> tuple:
     from the run's training demonstrations and play data (held-out ones for the accuracy)."""
     path = os.path.join(run, "classifier.pt")
     if not os.path.exists(path):
-        cfg = train.Config(**json.load(open(os.path.join(run, "config.json"))))
+        cfg = train.Config(**run_settings(run))
         demos = train.split(ur5.load_episodes(os.path.join(run, "demos.npz")))
         play = train.split(ur5.load_episodes(os.path.join(run, "play.npz")))
         train_classifier(demos[0] + play[0], demos[1] + play[1], cfg.latent_size, steps, cfg.wm_seed, path)
@@ -391,7 +391,8 @@ def world_models(runs: list, out: str | None, **options) -> dict:
     """``fidelity`` of several runs' world models in one JSON (``options``: fidelity's keywords); the
     top-level keys are those of the run whose world-model settings are train.py's defaults (the
     model a plain run trains)."""
-    default = {k: v for k, v in train.stage_key(train.Config(), "world_model").items() if k.startswith(("wm_", "policy"))}
+    default = {k: v for k, v in train.stage_key(train.Config(), "world_model").items()
+               if k.startswith(("wm_", "play", "policy"))}
     models, top = {}, {}
     for run in runs:
         r = models[run] = fidelity(run, **options)
@@ -567,7 +568,7 @@ def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | 
             got["rl_sim"] = train.run(replace(cfg, seed=s, out=learned + "_sim", world_model="sim", critic=""),
                                       resume=True, init_from=",".join(d for d in (learned, mine) if d))["eval"]["rl"]
         if "action_only" in arms:
-            base = train.Config(**json.load(open(os.path.join(learned, "config.json"))))
+            base = train.Config(**run_settings(learned))
             if not os.path.exists(os.path.join(learned, "action_only.pt")):
                 train.train_wam(base, *train.split(ur5.load_episodes(os.path.join(learned, "demos.npz"))),
                                 train.Log(learned), video=False)
@@ -1123,8 +1124,8 @@ def bench(run: str | None = None, cfg: train.Config | None = None) -> dict:
 
 
 # The short run both ways: the full run's models, batches and RL settings, few steps, one RL iteration.
-PROCESSES_RUN = dict(demos=10, play_episodes=10, sft_steps=100, wm_steps=100, val_every=50, snapshot_every=0,
-                     iterations=1, eval_episodes=16)
+PROCESSES_RUN = {**train.FORMER_DEFAULTS, **dict(demos=10, play_episodes=10, sft_steps=100, wm_steps=100, val_every=50,
+                                                 snapshot_every=0, iterations=1, eval_episodes=16)}  # the 8x8 model
 
 
 def processes(out: str, procs: int = 2, threads: int = 2, repeat: int = 3) -> dict:

@@ -87,7 +87,7 @@ class Config:
     # data
     demos: int = _f(0, "expert demonstrations (0: the paper's count for the task: 40/200/150/100)",
                     (lambda v: v == 0 or v >= 5, "0 or >= 5 (the 4:1 split must leave validation episodes)"))
-    play_episodes: int = _f(160, "world-model play episodes (perturbed-expert and random actions)",
+    play_episodes: int = _f(480, "world-model play episodes (perturbed-expert and random actions)",
                             (lambda v: v >= 5, ">= 5 (the 4:1 split must leave validation episodes)"))
     image_size: int = _f(64, "camera image size of the simulator", (lambda v: 8 <= v <= 1024, "in [8, 1024]"))
     cameras: str = _f("front", "camera views the models see, comma-separated", (
@@ -105,8 +105,8 @@ class Config:
     snapshot_every: int = _f(500, "SFT steps between kept snapshots sft_step<k>.pt (for Q1; 0: none)", AT_LEAST_0)
     # the world model: pretrained once, shared by runs that differ only in --seed (unless it sees the SFT policy)
     wm_seed: int = _f(0, "world model init and minibatch seed", AT_LEAST_0)
-    policy_episodes: int = _f(0, "episodes of the SFT policy in the simulator, before RL, added to the world "
-                              "model's training data", AT_LEAST_0)
+    policy_episodes: int = _f(160, "episodes of the SFT policy in the simulator, before RL, added to the world "
+                              "model's training data (so W has seen the states RL starts from; 0: none)", AT_LEAST_0)
     wm_sample_steps: int = _f(0, "0: a regression world model (the conditional mean); K: a generative one (flow "
                               "matching) sampled in K UniPC steps (its training depends only on K > 0, so "
                               "--init-from reuses it at another K)", AT_LEAST_0)
@@ -121,12 +121,12 @@ class Config:
                          "its actions from the same history (the first becomes the next observation; not in the "
                          "paper; at 4 the reward's ranking of the truth moves by under 0.04 either way, "
                          "docs/results.md)", AT_LEAST_1)
-    wm_arch: str = _f("patch", "world model network: patch (a transformer over patches) or unet (convolutional)",
-                      one_of("patch", "unet"))
+    wm_arch: str = _f("unet", "world model network: unet (convolutional) or patch (a transformer over patches, "
+                      "blurred where pixels change, docs/results.md)", one_of("patch", "unet"))
     wm_patch: int = _f(8, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
-    wm_width: int = _f(128, "world model width (unet: channels at full resolution)", AT_LEAST_1)
-    wm_depth: int = _f(4, "world model blocks (unet: per resolution)", AT_LEAST_1)
-    wm_steps: int = _f(5000, "world model training steps", AT_LEAST_1)
+    wm_width: int = _f(32, "world model width (unet: channels at full resolution)", AT_LEAST_1)
+    wm_depth: int = _f(2, "world model blocks (unet: per resolution)", AT_LEAST_1)
+    wm_steps: int = _f(6000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
     wm_unroll: int = _f(1, "world-model calls per training example: each after the first sees the model's own "
@@ -256,10 +256,21 @@ class Config:
                         sample_steps=max(1, self.wm_sample_steps), change_std=self.wm_change_std)
 
 
+# The world model's defaults before they became the U-Net's. A record (config.json, stages.json) made
+# before a field existed holds that field's value of the time: its default then, today's but for these.
+FORMER_DEFAULTS = dict(wm_arch="patch", wm_width=128, wm_depth=4, wm_steps=5000, play_episodes=160, policy_episodes=0)
+
+
+def recorded(record: dict) -> dict:
+    """Every setting of a run's record, each field it lacks at the value it had before that field existed."""
+    return {**asdict(Config()), **FORMER_DEFAULTS, **record}
+
+
 # The smoke run: a handful of laptop demonstrations and models that train in seconds.
-TINY = dict(demos=10, play_episodes=20, wam_width=64, wam_depth=2, head_width=64, head_depth=1, sft_steps=500,
-            sft_batch=16, sft_lr=1e-3, val_every=100, wm_width=64, wm_depth=2, wm_steps=500, wm_batch=16, wm_lr=1e-3,
-            iterations=3, groups=2, group_size=4, chunks=3, epochs=1, minibatch=8, eval_episodes=10, snapshot_every=0)
+TINY = dict(demos=10, play_episodes=20, policy_episodes=5, wam_width=64, wam_depth=2, head_width=64, head_depth=1,
+            sft_steps=500, sft_batch=16, sft_lr=1e-3, val_every=100, wm_width=8, wm_depth=1, wm_steps=500,
+            wm_batch=16, wm_lr=1e-3, iterations=3, groups=2, group_size=4, chunks=3, epochs=1, minibatch=8,
+            eval_episodes=10, snapshot_every=0)
 
 
 def _bad(name: str, value, what: str):
@@ -729,13 +740,13 @@ def stage_key(cfg: Config, stage: str) -> dict:
 
 
 def _manifest(out: str) -> dict:
-    """stage -> the settings recorded for it; a field recorded before it existed reads as its default."""
+    """stage -> the settings recorded for it; a field recorded before it existed reads as its value then."""
     path = os.path.join(out, MANIFEST)
     made = json.load(open(path)) if os.path.exists(path) else {}
     for key in made.values():  # a world model recorded by its sampling steps, before those became RL's
         if "wm_sample_steps" in key:
             key.setdefault("wm_generative", key["wm_sample_steps"] > 0)
-    return {stage: {**stage_key(Config(), stage), **key} for stage, key in made.items()}
+    return {stage: {**stage_key(Config(**recorded({})), stage), **key} for stage, key in made.items()}
 
 
 def _differs(made: dict, want: dict) -> list:

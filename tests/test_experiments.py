@@ -303,9 +303,10 @@ def test_q2_writes_three_arms_per_trial(tmp_path):
     assert os.stat(tmp_path / "q2b" / "seed1_sim" / "rl.pt").st_ino == os.stat(q2 / "seed1_sim" / "rl.pt").st_ino
     assert os.stat(tmp_path / "q2b" / "seed1" / "rl.pt").st_ino != os.stat(q2 / "seed1" / "rl.pt").st_ino
     assert other["arms"]["rl_sim"] == saved["arms"]["rl_sim"] and other["arms"]["sft"] == saved["arms"]["sft"]
-    # a run made before a field existed is read at that field's default
+    # a run made before a field existed is read at that field's value then: --wm-arch's was patch, as
+    # this run's, though the default is now unet
     older = json.load(open(q2 / "seed0_sim" / "config.json"))
-    del older["wm_patch"]
+    del older["wm_patch"], older["wm_arch"]
     train.write_json(str(q2 / "seed0_sim" / "config.json"), older)
     table = experiments.gather([str(q2 / "seed0"), str(q2 / "seed0_sim")], str(tmp_path / "sweep.json"))
     assert table["runs"][1]["settings"] == {"world_model": "sim"}

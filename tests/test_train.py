@@ -14,10 +14,10 @@ import ur5
 from wam import WorldActionModel
 from world_model import ActionConditionedWorldModel
 
-MICRO = replace(train.Config(), demos=5, play_episodes=5, latent_size=16, wam_width=32, wam_depth=1, head_width=32,
-                head_depth=1, sft_steps=2, sft_batch=4, val_every=2, wm_width=32, wm_depth=1, wm_steps=2, wm_batch=4,
-                iterations=2, groups=2, group_size=2, chunks=2, epochs=2, minibatch=3, unipc_steps=2,
-                eval_episodes=1, rl_lr=1e-3, snapshot_every=1)
+MICRO = replace(train.Config(), demos=5, play_episodes=5, policy_episodes=0, latent_size=16, wam_width=32, wam_depth=1,
+                head_width=32, head_depth=1, sft_steps=2, sft_batch=4, val_every=2, wm_arch="patch", wm_width=32,
+                wm_depth=1, wm_steps=2, wm_batch=4, iterations=2, groups=2, group_size=2, chunks=2, epochs=2,
+                minibatch=3, unipc_steps=2, eval_episodes=1, rl_lr=1e-3, snapshot_every=1)
 
 
 def fake_episode(T=12, seed=0, V=len(MICRO.views)):
@@ -242,6 +242,16 @@ def test_help_lists_every_flag(capsys):
     for f in fields(train.Config):
         assert f"--{f.name.replace('_', '-')}" in text
     assert "--tiny" in text and "--resume" in text
+
+
+def test_the_former_world_model_defaults_first_give_a_former_run_and_later_flags_win():
+    # the README's way to rerun a command made before the U-Net became the default world model
+    former = sum(([f"--{k.replace('_', '-')}", str(v)] for k, v in train.FORMER_DEFAULTS.items()), [])
+    parse = lambda argv: train.config_from(train.config_parser("t", "").parse_args(former + argv))  # noqa: E731
+    assert all(getattr(parse([]), k) == v for k, v in train.FORMER_DEFAULTS.items())
+    assert parse(["--wm-arch", "unet", "--wm-steps", "2500"]).wm_arch == "unet"
+    assert parse(["--wm-steps", "2500"]).wm_steps == 2500
+    assert train.stage_key(parse([]), "world_model") == train.stage_key(train.Config(**train.recorded({})), "world_model")
 
 
 def test_bad_flags_are_clear_errors(capsys):
@@ -491,12 +501,14 @@ def test_init_from_a_longer_rl_run_replays_its_first_iterations(finished, tmp_pa
     assert rl_rows(out) == rl_rows(finished)[:1]
 
 
-def test_a_setting_recorded_before_it_existed_reads_as_its_default(finished, tmp_path):
+def test_a_setting_recorded_before_it_existed_reads_as_its_value_then(finished, tmp_path):
     out = tmp_path / "old"
     shutil.copytree(finished, out)
     made = json.load(open(out / "stages.json"))
-    # As a run made before --wm-arch existed recorded its stages:
+    # As a run made before --wm-arch existed recorded its stages (a patch model, though the default
+    # is now a U-Net):
     assert [stage for stage, key in made.items() if key.pop("wm_arch", None)] == ["world_model", "rl"]
+    assert train.Config().wm_arch != "patch"
     (out / "stages.json").write_text(json.dumps(made))
     before = (out / "world_model.pt").read_bytes()
     train.run(replace(MICRO, out=str(out)), resume=True)
