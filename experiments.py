@@ -391,12 +391,12 @@ def world_models(runs: list, out: str | None, **options) -> dict:
     """``fidelity`` of several runs' world models in one JSON (``options``: fidelity's keywords); the
     top-level keys are those of the run whose world-model settings are train.py's defaults (the
     model a plain run trains)."""
-    default = {k: v for k, v in train.stage_key(train.Config(), "world_model").items()
-               if k.startswith(("wm_", "play", "policy"))}
+    def settings(cfg):  # of the world model itself, not of the SFT model its policy data came from
+        return {k: v for k, v in train.stage_key(cfg, "world_model").items() if k.startswith(("wm_", "play", "policy"))}
     models, top = {}, {}
     for run in runs:
         r = models[run] = fidelity(run, **options)
-        if all(run_settings(run)[k] == v for k, v in default.items()):
+        if settings(train.Config(**run_settings(run))) == settings(train.Config()):
             top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
                    "copy_psnr_changing_db": r["psnr_copy_last_changed"],
                    "auroc_classifier_vs_truth": r["sft"]["auroc_classifier_vs_truth"],
@@ -552,7 +552,7 @@ def q2(cfg: train.Config, seeds: list, out: str, results: str, init_from: str | 
     model, RL with the simulator as world model (the same RL settings less ``--critic``: the
     simulator has no errors for a critic to flag), and the action-only flow policy trained on the
     same demonstrations; one run directory per arm and training seed (runs after the first share
-    its demonstrations, play data and world model, as a pretrained world model is shared).
+    its demonstrations and play data, and its world model unless that saw the SFT policy's executions).
     ``init_from`` (comma-separated runs; ``{seed}`` in a path stands for the training seed) gives
     every seed's runs matching stages to start from first, e.g. finished runs of both arms, which
     are then only evaluated. ``arms`` picks a subset (e.g. SFT and RL for another world model).

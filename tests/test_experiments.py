@@ -2,7 +2,8 @@
 import copy
 import json
 import os
-from dataclasses import replace
+import shutil
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -81,6 +82,23 @@ def test_q3_and_q4_write_their_files(micro_run):
         assert len(q4[split_name]["reward"]) == 4 and len(q4[split_name]["sim_success"]) == 4
     for name in ("q4.json", "q4_model.png", "q4_sim.png"):
         assert os.path.exists(os.path.join(micro_run, name))
+
+
+def test_fidelity_names_the_run_at_the_default_world_model_settings(micro_run, tmp_path):
+    default = tmp_path / "default"  # the micro run, recorded as if made at train.py's world-model defaults
+    shutil.copytree(micro_run, default)
+    config = json.load(open(default / "config.json"))
+    defaults = {k: v for k, v in asdict(train.Config()).items() if k.startswith(("wm_", "play", "policy"))}
+    assert any(config[k] != v for k, v in defaults.items())
+    train.write_json(str(default / "config.json"), {**config, **defaults})
+    res = experiments.world_models([micro_run, str(default)], None, groups=1, group_size=2)
+    r = res["models"][str(default)]
+    top = {"default_run": str(default), "psnr_changing_db": r["psnr_model_changed"],
+           "copy_psnr_changing_db": r["psnr_copy_last_changed"],
+           "auroc_classifier_vs_truth": r["sft"]["auroc_classifier_vs_truth"],
+           "auroc_reward_vs_truth": r["sft"]["reward"]["combined"]["auroc_within_groups"]}
+    assert json.dumps({k: v for k, v in res.items() if k != "models"}) == json.dumps(top)  # NaN where no group has both
+    assert "default_run" not in experiments.world_models([micro_run], None, groups=1, group_size=2)
 
 
 def test_fidelity_and_gap_pictures(micro_run, tmp_path):
