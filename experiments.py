@@ -393,10 +393,11 @@ def world_models(runs: list, out: str | None, **options) -> dict:
     model a plain run trains)."""
     def settings(cfg):  # of the world model itself, not of the SFT model its policy data came from
         return {k: v for k, v in train.stage_key(cfg, "world_model").items() if k.startswith(("wm_", "play", "policy"))}
-    models, top = {}, {}
+    default, models, top = settings(train.Config()), {}, {}
     for run in runs:
+        at_default = settings(train.Config(**run_settings(run))) == default  # read before the long measurement
         r = models[run] = fidelity(run, **options)
-        if settings(train.Config(**run_settings(run))) == settings(train.Config()):
+        if at_default:
             top = {"default_run": run, "psnr_changing_db": r["psnr_model_changed"],
                    "copy_psnr_changing_db": r["psnr_copy_last_changed"],
                    "auroc_classifier_vs_truth": r["sft"]["auroc_classifier_vs_truth"],
@@ -1124,8 +1125,8 @@ def bench(run: str | None = None, cfg: train.Config | None = None) -> dict:
 
 
 # The short run both ways: the full run's models, batches and RL settings, few steps, one RL iteration.
-PROCESSES_RUN = {**train.FORMER_DEFAULTS, **dict(demos=10, play_episodes=10, sft_steps=100, wm_steps=100, val_every=50,
-                                                 snapshot_every=0, iterations=1, eval_episodes=16)}  # the 8x8 model
+PROCESSES_RUN = dict(train.FORMER_DEFAULTS, demos=10, play_episodes=10, sft_steps=100, wm_steps=100,  # the 8x8 model
+                     val_every=50, snapshot_every=0, iterations=1, eval_episodes=16)
 
 
 def processes(out: str, procs: int = 2, threads: int = 2, repeat: int = 3) -> dict:
