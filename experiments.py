@@ -379,8 +379,11 @@ def fidelity(run: str, *, groups: int = 16, group_size: int = 16, sample_steps: 
                   f"classifier's errors {c['auroc_vs_classifier_error']:.3f} {ci(c['auroc_vs_classifier_error_ci95'])}; "
                   f"--reward {cfg.reward} vs truth within groups {c['auroc_rl_reward']:.3f}, less {cfg.lam_unc:g} x "
                   f"disagreement {c['auroc_rl_reward_penalised']:.3f}", flush=True)
-    res["train_s"] = sum(r["seconds"] for r in read_metrics(os.path.join(run, "metrics.jsonl"), "wall")
-                         if r["name"] == "world model")
+    # the checkpoint's own record: a run that linked the model (--init-from) spent no time training it;
+    # a checkpoint written before it kept the record is timed by its run's world-model stage
+    trained = train.read_checkpoint(os.path.join(run, "world_model.pt"), ActionConditionedWorldModel).get("train_s")
+    res["train_s"] = trained if trained is not None else sum(
+        r["seconds"] for r in read_metrics(os.path.join(run, "metrics.jsonl"), "wall") if r["name"] == "world model")
     res["sample_steps"] = wm.config.sample_steps if wm.config.generative else 0
     res["wm_noise"], res["wm_samples"] = cfg.wm_noise, cfg.wm_samples
     train.write_json(os.path.join(run, "fidelity.json"), res)

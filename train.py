@@ -363,7 +363,8 @@ def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps:
         val_every: int, ckpt: str, seed: int, log: Log, extra: dict | None = None, snapshot_every: int = 0) -> float:
     """AdamW with warm-up and cosine decay on ``train_loss(indices, generator)``; every
     ``val_every`` steps the mean ``val_loss`` over 8 fixed batches (fixed noise too) decides the
-    checkpoint: the lowest validation loss is kept (the paper's selection). The best so far lives
+    checkpoint: the lowest validation loss is kept (the paper's selection), with the whole
+    training's wall time as ``train_s``. The best so far lives
     in ``ckpt + ".partial"`` and becomes ``ckpt`` when training ends, so ``ckpt`` exists only for a
     finished stage. Every ``snapshot_every`` steps the weights are kept as ``<ckpt stem>_step<k>.pt``.
     Several processes (parallel.py) train on slices of the same minibatches, each with its own noise."""
@@ -402,7 +403,9 @@ def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps:
             log(name, step=step, loss=loss.item(), val_loss=val, best_val_loss=best, elapsed_s=time.time() - start)
     if not math.isfinite(best):
         raise FloatingPointError(f"[{name}] no finite validation loss in {steps} steps; nothing was saved")
-    if parallel.is_main():
+    if parallel.is_main():  # the training time travels with the file, into the runs that link it (--init-from)
+        kept = torch.load(f"{ckpt}.partial", map_location="cpu", weights_only=True)
+        ur5.atomic_write(f"{ckpt}.partial", lambda f: torch.save({**kept, "train_s": time.time() - start}, f))
         os.replace(f"{ckpt}.partial", ckpt)
     parallel.barrier()
     return best

@@ -104,7 +104,9 @@ def test_fidelity_names_the_run_at_the_default_world_model_settings(micro_run, t
 def test_fidelity_and_gap_pictures(micro_run, tmp_path):
     res = experiments.world_models([micro_run], str(tmp_path / "wm.json"), groups=2, group_size=2,
                                    clips_from=micro_run, critic=micro_run)["models"][micro_run]
-    assert res["clips"] > 0 and res["psnr_model"] > 0 and res["train_s"] > 0
+    assert res["clips"] > 0 and res["psnr_model"] > 0
+    trained = train.read_checkpoint(os.path.join(micro_run, "world_model.pt"), ActionConditionedWorldModel)["train_s"]
+    assert res["train_s"] == trained > 0  # the checkpoint's record, which a run linking the model shares
     keys = ("psnr_model", "psnr_copy_last", "psnr_model_changed", "psnr_copy_last_changed", "changed_fraction", "clips",
             "later_calls")
     assert len(res["later_calls"]) == MICRO.chunks - 1  # the rollout's N calls
