@@ -282,6 +282,19 @@ def psnr_table(model: ActionConditionedWorldModel, data: train.Chunks, batch: in
     return {**out[0], "clips": len(data), **({"later_calls": out[1:]} if calls > 1 else {})}
 
 
+def world_model_train_s(run: str) -> float | None:
+    """Seconds it took to train ``run``'s world model: the checkpoint's own record, which a run that
+    linked the model (--init-from) shares. A checkpoint written before it kept the record is timed
+    by its run's world-model stage if that stage trained it (it logged training steps), and is
+    None (not known here) if the run linked it, whose stage took only the link's time."""
+    trained = train.read_checkpoint(os.path.join(run, "world_model.pt"), ActionConditionedWorldModel).get("train_s")
+    if trained is None:
+        rows = read_metrics(os.path.join(run, "metrics.jsonl"))
+        if any(r.get("stage") == "world_model" for r in rows):
+            trained = sum(r["seconds"] for r in rows if r.get("stage") == "wall" and r["name"] == "world model")
+    return trained
+
+
 def fidelity(run: str, *, groups: int = 16, group_size: int = 16, sample_steps: int | None = None,
              rl_policy: str | None = None, clips_from: str | None = None, critic: str | None = None,
              wm_noise: str | None = None, wm_samples: int | None = None) -> dict:
@@ -379,11 +392,7 @@ def fidelity(run: str, *, groups: int = 16, group_size: int = 16, sample_steps: 
                   f"classifier's errors {c['auroc_vs_classifier_error']:.3f} {ci(c['auroc_vs_classifier_error_ci95'])}; "
                   f"--reward {cfg.reward} vs truth within groups {c['auroc_rl_reward']:.3f}, less {cfg.lam_unc:g} x "
                   f"disagreement {c['auroc_rl_reward_penalised']:.3f}", flush=True)
-    # the checkpoint's own record: a run that linked the model (--init-from) spent no time training it;
-    # a checkpoint written before it kept the record is timed by its run's world-model stage
-    trained = train.read_checkpoint(os.path.join(run, "world_model.pt"), ActionConditionedWorldModel).get("train_s")
-    res["train_s"] = trained if trained is not None else sum(
-        r["seconds"] for r in read_metrics(os.path.join(run, "metrics.jsonl"), "wall") if r["name"] == "world model")
+    res["train_s"] = world_model_train_s(run)
     res["sample_steps"] = wm.config.sample_steps if wm.config.generative else 0
     res["wm_noise"], res["wm_samples"] = cfg.wm_noise, cfg.wm_samples
     train.write_json(os.path.join(run, "fidelity.json"), res)

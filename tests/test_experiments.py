@@ -31,6 +31,21 @@ def test_psnr_table_against_the_copy_baseline():
     assert res["changed_fraction"] == 0 and res["psnr_model_changed"] is None
 
 
+def test_world_model_train_s_from_the_checkpoint_else_from_a_stage_that_trained(tmp_path):
+    wm = ActionConditionedWorldModel(WMConfig(image_size=16))
+    linked, trained = str(tmp_path / "linked"), str(tmp_path / "trained")
+    for run in (linked, trained):  # checkpoints written before they kept their training time
+        log = train.Log(run)
+        train.save_model(os.path.join(run, "world_model.pt"), wm)
+    train.Log(linked)("wall", name="world model", seconds=0.05)  # --init-from: the link's time, no training steps
+    assert experiments.world_model_train_s(linked) is None
+    log("world_model", step=250, loss=0.1, val_loss=0.1, best_val_loss=0.1, elapsed_s=9.0)
+    log("wall", name="world model", seconds=12.5)
+    assert experiments.world_model_train_s(trained) == 12.5  # the stage that trained it
+    train.save_model(os.path.join(linked, "world_model.pt"), wm, train_s=321.0)
+    assert experiments.world_model_train_s(linked) == 321.0  # the checkpoint's own record first
+
+
 def test_psnr_table_reports_progress_up_to_every_clip(capsys):
     data = rollout.Chunks([fake_episode(30, s) for s in range(2)], WAMConfig(), WMConfig(image_size=16))
     wm = ActionConditionedWorldModel(train.Config(latent_size=16).wm_config())
