@@ -65,9 +65,9 @@ class WMConfig:
     pose_hz: float = 20.0  # the rate of its pose input (the WAM acts at the control rate)
     history_frames: int = 1  # past frames (1/frame_hz apart) besides the current one
     history_poses: int = 4  # past poses (1/pose_hz apart), the last one the current pose
-    arch: str = "patch"  # the network: "patch" (transformer) or "unet" (module docstring)
-    width: int = 128  # patch: token width; unet: channels at full resolution (x2, x4 below)
-    depth: int = 4  # patch: transformer blocks; unet: blocks per resolution
+    arch: str = "unet"  # the network: "unet" or "patch" (transformer) (module docstring); train.py's default
+    width: int = 32  # unet: channels at full resolution (x2, x4 below); patch: token width
+    depth: int = 2  # unet: blocks per resolution; patch: transformer blocks
     heads: int = 4
     generative: bool = False  # flow matching over the future frames instead of regression (module docstring)
     sample_steps: int = 4  # UniPC steps of a generative model's predict

@@ -16,7 +16,7 @@ def models(seed=0):
     torch.manual_seed(seed)
     wam = WorldActionModel(WAMConfig(image_size=32, latent_size=16, width=32, depth=1, head_width=32, head_depth=1,
                                      heads=2))
-    wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2))
+    wm = ActionConditionedWorldModel(WMConfig(image_size=16, arch="patch", width=32, depth=1, heads=2))
     with torch.no_grad():
         for p in list(wam.parameters()) + list(wm.parameters()):
             p.normal_(0, 0.05)
@@ -116,7 +116,7 @@ def test_rollout_shapes_determinism_and_batching():
 def test_a_split_of_the_groups_rolls_out_what_the_whole_batch_does(generative, share_noise, samples):
     wam, _ = models()
     torch.manual_seed(1)
-    wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=generative,
+    wm = ActionConditionedWorldModel(WMConfig(image_size=16, arch="patch", width=32, depth=1, heads=2, generative=generative,
                                               sample_steps=2)).freeze()
     def roll(part):
         return rollout.cross_model_rollout(wam, wm, resets(3), 2, 2, generator=torch.Generator().manual_seed(0),
@@ -130,7 +130,7 @@ def test_a_split_of_the_groups_rolls_out_what_the_whole_batch_does(generative, s
 
 def test_shared_noise_gives_a_group_one_draw_per_chunk():
     wam, _ = models()
-    wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=True,
+    wm = ActionConditionedWorldModel(WMConfig(image_size=16, arch="patch", width=32, depth=1, heads=2, generative=True,
                                               sample_steps=2)).freeze()
     seen, predict = [], wm.predict
     wm.predict = lambda *a, noise=None, **k: seen.append(noise) or predict(*a, noise=noise, **k)
@@ -150,7 +150,7 @@ def test_shared_noise_gives_a_group_one_draw_per_chunk():
 
 def test_samples_average_the_reward_over_further_draws_and_the_first_is_the_observation():
     wam, _ = models()
-    wm = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=True,
+    wm = ActionConditionedWorldModel(WMConfig(image_size=16, arch="patch", width=32, depth=1, heads=2, generative=True,
                                               sample_steps=2))
     with torch.no_grad():  # weights large enough that the draws part visibly
         for p in wm.parameters():
@@ -203,7 +203,7 @@ def test_critics_disagreement_is_subtracted_from_the_reward():
     first, _ = rollout.start_history(other, resets(), 3, wam.config.control_hz).predict(pen.actions[:, :, 0].flatten(0, 1))
     expect = reward.disagreement(base.video_w[:, :, 0].flatten(0, 1), [first.round()]).reshape(2, 3)
     assert torch.allclose(pen.disagreement[..., 0], expect, rtol=0.02)
-    flow = ActionConditionedWorldModel(WMConfig(image_size=16, width=32, depth=1, heads=2, generative=True)).freeze()
+    flow = ActionConditionedWorldModel(WMConfig(image_size=16, arch="patch", width=32, depth=1, heads=2, generative=True)).freeze()
     with pytest.raises(ValueError, match="critics must be regression world models"):
         roll(critics=(flow,))
 

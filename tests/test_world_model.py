@@ -3,7 +3,7 @@ import torch
 
 from world_model import ActionConditionedWorldModel, WMConfig, _rotvec_to_6d
 
-TINY = WMConfig(image_size=16, patch=8, width=32, depth=1, heads=2)
+TINY = WMConfig(image_size=16, arch="patch", patch=8, width=32, depth=1, heads=2)
 UNET = WMConfig(image_size=16, arch="unet", width=8, depth=1)
 
 
@@ -93,7 +93,7 @@ def test_rollout_loss_feeds_each_call_the_models_own_detached_prediction():
     assert (loss - teacher_forced).abs() > 1e-4
     assert torch.equal(trained_a_little().rollout_loss(batches[:1]), trained_a_little().loss(batches[0]))
     with pytest.raises(ValueError, match="regression"):
-        ActionConditionedWorldModel(WMConfig(image_size=16, patch=8, width=32, depth=1, heads=2, generative=True)).rollout_loss(batches)
+        ActionConditionedWorldModel(WMConfig(image_size=16, arch="patch", patch=8, width=32, depth=1, heads=2, generative=True)).rollout_loss(batches)
 
 
 def test_rotation_6d_is_the_matrix_columns():
@@ -122,7 +122,7 @@ def test_bad_input():
         WMConfig(frames=3, pose_hz=15.0)
 
 
-GEN = WMConfig(image_size=16, patch=4, width=32, depth=1, heads=2, generative=True, sample_steps=3)
+GEN = WMConfig(image_size=16, arch="patch", patch=4, width=32, depth=1, heads=2, generative=True, sample_steps=3)
 
 
 def generative(seed=0):
