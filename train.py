@@ -121,11 +121,11 @@ class Config:
                          "its actions from the same history (the first becomes the next observation; not in the "
                          "paper; at 4 the reward's ranking of the truth moves by under 0.04 either way, "
                          "docs/results.md)", AT_LEAST_1)
-    wm_arch: str = _f("unet", "world model network: unet (convolutional) or patch (a transformer over patches, "
+    wm_arch: str = _f(WMConfig.arch, "world model network: unet (convolutional) or patch (a transformer over patches, "
                       "blurred where pixels change, docs/results.md)", one_of("patch", "unet"))
-    wm_patch: int = _f(8, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
-    wm_width: int = _f(32, "world model width (unet: channels at full resolution)", AT_LEAST_1)
-    wm_depth: int = _f(2, "world model blocks (unet: per resolution)", AT_LEAST_1)
+    wm_patch: int = _f(WMConfig.patch, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
+    wm_width: int = _f(WMConfig.width, "world model width (unet: channels at full resolution)", AT_LEAST_1)
+    wm_depth: int = _f(WMConfig.depth, "world model blocks (unet: per resolution)", AT_LEAST_1)
     wm_steps: int = _f(6000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)

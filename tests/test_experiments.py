@@ -35,10 +35,11 @@ def test_world_model_train_s_from_the_checkpoint_else_from_a_stage_that_trained(
     wm = ActionConditionedWorldModel(WMConfig(image_size=16))
     linked, trained = str(tmp_path / "linked"), str(tmp_path / "trained")
     for run in (linked, trained):  # checkpoints written before they kept their training time
-        log = train.Log(run)
+        os.makedirs(run)
         train.save_model(os.path.join(run, "world_model.pt"), wm)
     train.Log(linked)("wall", name="world model", seconds=0.05)  # --init-from: the link's time, no training steps
     assert experiments.world_model_train_s(linked) is None
+    log = train.Log(trained)
     log("world_model", step=250, loss=0.1, val_loss=0.1, best_val_loss=0.1, elapsed_s=9.0)
     log("wall", name="world model", seconds=12.5)
     assert experiments.world_model_train_s(trained) == 12.5  # the stage that trained it
