@@ -129,6 +129,9 @@ class Config:
     wm_steps: int = _f(6000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
+    wm_ema: float = _f(0.0, "world model: decay of an exponential moving average of its weights, which is then "
+                       "what is validated and kept (0: the trained weights themselves)",
+                       (lambda v: 0 <= v < 1, "in [0, 1)"))
     wm_unroll: int = _f(1, "world-model calls per training example: each after the first sees the model's own "
                         "prediction of the one before as its frames, as in a rollout (the pushforward trick; "
                         "regression only; not in the paper; 1: every call sees recorded frames)", AT_LEAST_1)
@@ -360,22 +363,29 @@ def split(episodes: list):
 
 
 def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps: int, batch: int, lr: float,
-        val_every: int, ckpt: str, seed: int, log: Log, extra: dict | None = None, snapshot_every: int = 0) -> float:
+        val_every: int, ckpt: str, seed: int, log: Log, extra: dict | None = None, snapshot_every: int = 0,
+        ema: float = 0.0) -> float:
     """AdamW with warm-up and cosine decay on ``train_loss(indices, generator)``; every
     ``val_every`` steps the mean ``val_loss`` over 8 fixed batches (fixed noise too) decides the
     checkpoint: the lowest validation loss is kept (the paper's selection), with the whole
     training's wall time as ``train_s``. The best so far lives
     in ``ckpt + ".partial"`` and becomes ``ckpt`` when training ends, so ``ckpt`` exists only for a
     finished stage. Every ``snapshot_every`` steps the weights are kept as ``<ckpt stem>_step<k>.pt``.
+    With ``ema`` = d > 0 an exponential moving average of the weights (decay min(d, (1 + k) / (10 + k))
+    at step k, so early steps are not held at the initial weights) is what is validated and kept,
+    and the trained weights' own validation loss is logged beside it (``val_loss_raw``), their best
+    kept as ``<ckpt stem>_trained.pt`` so that the two can be compared.
     Several processes (parallel.py) train on slices of the same minibatches, each with its own noise."""
     rng, g = np.random.default_rng(0), torch.Generator().manual_seed(seed)
     g_noise = g if parallel.world() == 1 else torch.Generator().manual_seed(seed * 1_000_003 + parallel.rank())
     step_loss, mine = parallel.data_parallel(model, train_loss), parallel.share(batch)
     val_idx = [rng.integers(0, n_val, batch) for _ in range(8)]
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=0.01)
+    params = [p for p in model.parameters() if p.requires_grad]
+    avg = [p.detach().clone() for p in params] if ema else None
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / steps)))
-    best, start = math.inf, time.time()
+    best, best_raw, start = math.inf, math.inf, time.time()
     for step in range(1, steps + 1):
         model.train()
         loss = step_loss(torch.randint(n_train, (batch,), generator=g)[mine.start: mine.stop].numpy(), g_noise)
@@ -386,21 +396,31 @@ def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps:
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         sched.step()
+        if avg:  # every process took the same step, so the averages agree too
+            torch._foreach_lerp_(avg, [p.detach() for p in params], 1 - min(ema, (1 + step) / (10 + step)))
         if snapshot_every and step % snapshot_every == 0:
             save_model(f"{os.path.splitext(ckpt)[0]}_step{step}.pt", model, step=step, **(extra or {}))
         if step % val_every == 0 or step == steps:
             model.eval()
-            with torch.no_grad():  # the fixed batches split over the processes, their sum agreed by all
-                val = np.sum([val_loss(val_idx[i], torch.Generator().manual_seed(1000 + i)).item()
-                              for i in parallel.share(len(val_idx))])
-                val = parallel.total(torch.tensor(val, dtype=torch.float64)).item() / len(val_idx)
-                loss = parallel.total(loss) / parallel.world()
-            if val < best:
-                best = val
-                save_model(f"{ckpt}.partial", model, step=step, val_loss=val, **(extra or {}))
+            with torch.no_grad():
+                loss, raw = parallel.total(loss) / parallel.world(), {}
+                if avg:  # the trained weights' own loss; then the average stands in for them until it is kept
+                    raw["val_loss_raw"] = _validate(val_loss, val_idx)
+                    if raw["val_loss_raw"] < best_raw:
+                        best_raw = raw["val_loss_raw"]
+                        save_model(f"{os.path.splitext(ckpt)[0]}_trained.pt", model, step=step, val_loss=best_raw,
+                                   **(extra or {}))
+                    trained = [p.detach().clone() for p in params]
+                    torch._foreach_copy_(params, avg)
+                val = _validate(val_loss, val_idx)
+                if val < best:
+                    best = val
+                    save_model(f"{ckpt}.partial", model, step=step, val_loss=val, **(extra or {}))
+                if avg:
+                    torch._foreach_copy_(params, trained)
             print(f"[{name}] step {step:5d}/{steps}  loss {loss.item():.4f}  val {val:.4f}  best {best:.4f}  "
-                  f"{_eta(start, step, steps)}", flush=True)
-            log(name, step=step, loss=loss.item(), val_loss=val, best_val_loss=best, elapsed_s=time.time() - start)
+                  + "".join(f"(trained weights {v:.4f})  " for v in raw.values()) + _eta(start, step, steps), flush=True)
+            log(name, step=step, loss=loss.item(), val_loss=val, best_val_loss=best, **raw, elapsed_s=time.time() - start)
     if not math.isfinite(best):
         raise FloatingPointError(f"[{name}] no finite validation loss in {steps} steps; nothing was saved")
     if parallel.is_main():  # the training time travels with the file, into the runs that link it (--init-from)
@@ -409,6 +429,13 @@ def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps:
         os.replace(f"{ckpt}.partial", ckpt)
     parallel.barrier()
     return best
+
+
+def _validate(val_loss, val_idx: list) -> float:
+    """The mean of ``val_loss`` over the fixed batches, split over the processes, their sum agreed by all."""
+    val = np.sum([val_loss(val_idx[i], torch.Generator().manual_seed(1000 + i)).item()
+                  for i in parallel.share(len(val_idx))])
+    return parallel.total(torch.tensor(val, dtype=torch.float64)).item() / len(val_idx)
 
 
 def train_wam(cfg: Config, train_eps, val_eps, log: Log, video: bool = True) -> WorldActionModel:
@@ -440,7 +467,8 @@ def train_world_model(cfg: Config, train_eps, val_eps, log: Log) -> ActionCondit
     calls = lambda data, idx: [data.wm_batch(idx, wcfg, k * wcfg.frames) for k in range(cfg.wm_unroll)]  # noqa: E731
     fit("world_model", model, lambda idx, g: model.rollout_loss(calls(tr, idx), g),
         lambda idx, g: model.rollout_loss(calls(va, idx), g), len(tr), len(va),
-        cfg.wm_steps, cfg.wm_batch, cfg.wm_lr, cfg.val_every, path, cfg.wm_seed, log, {"task": cfg.task})
+        cfg.wm_steps, cfg.wm_batch, cfg.wm_lr, cfg.val_every, path, cfg.wm_seed, log, {"task": cfg.task},
+        ema=cfg.wm_ema)
     return load_world_model(cfg, path)
 
 
@@ -716,8 +744,8 @@ STAGES = {
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_generative", "wm_change_std", "wm_arch",
-                                       "wm_patch", "wm_width", "wm_depth", "wm_steps", "wm_batch", "wm_lr", "wm_unroll",
-                                       "val_every"),
+                                       "wm_patch", "wm_width", "wm_depth", "wm_steps", "wm_batch", "wm_lr", "wm_ema",
+                                       "wm_unroll", "val_every"),
                     ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
                      "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",
@@ -783,12 +811,18 @@ def record_stage(cfg: Config, stage: str) -> None:
     write_json(os.path.join(cfg.out, MANIFEST), {**_manifest(cfg.out), stage: stage_key(cfg, stage)})
 
 
+def _beside(stage: str, files) -> list:
+    """The files kept beside a stage's own: SFT's snapshots, an averaged world model's trained weights (``fit``)."""
+    prefix = {"sft": "sft_step", "world_model": "world_model_trained"}.get(stage)
+    return [f for f in files if prefix and f.startswith(prefix) and f.endswith(".pt")]
+
+
 def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -> None:
     """The run directory: a fresh run refuses one holding a run unless ``overwrite``; ``init_from`` (one run
     directory, or several comma-separated) links in, for each stage, the file of the first directory whose
     record matches this run's settings (rl.pt if <= --iterations, else RL replays)."""
     existing = sorted(f for f in (os.listdir(cfg.out) if os.path.isdir(cfg.out) else ())
-                      if f in RUN_FILES or (f.startswith("sft_step") and f.endswith(".pt")))
+                      if f in RUN_FILES or any(_beside(stage, [f]) for stage in STAGES))
     parallel.barrier()  # every process has looked before rank 0 changes anything
     if existing and not resume:
         if not overwrite:
@@ -805,7 +839,7 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
             src = os.path.join(d, name)
             if stage in record and not _differs(record[stage], stage_key(cfg, stage)) and os.path.exists(src) and (
                     stage != "rl" or read_checkpoint(src, WorldActionModel)["iteration"] <= cfg.iterations):
-                for f in [name] + [f for f in os.listdir(d) if stage == "sft" and f.startswith("sft_step")]:
+                for f in [name] + _beside(stage, os.listdir(d)):
                     _link(os.path.join(d, f), os.path.join(cfg.out, f))
                 record_stage(cfg, stage)
                 print(f"   {name} from {d}", flush=True)

@@ -287,6 +287,34 @@ def test_an_unrolled_world_model_is_chosen_on_its_unrolled_loss_and_kept_apart(t
             replace(MICRO, wm_samples=2, **other).resolved()
 
 
+class _Scalar(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.w, self.config = torch.nn.Parameter(torch.tensor([3.0])), train.Config()  # save_model keeps a config
+
+
+def test_an_averaged_model_is_validated_and_kept_while_training_goes_on_with_its_own_weights(tmp_path):
+    model, d, steps, seen, checked = _Scalar(), 0.5, 6, [], []
+    def train_loss(idx, g):
+        seen.append(model.w.item())  # the weights of steps 1..k-1, k = the call
+        return (model.w - 1.0).pow(2).sum()
+    def val_loss(idx, g):
+        checked.append(model.w.item())
+        return (model.w - 1.0).pow(2).sum()
+    train.fit("m", model, train_loss, val_loss, 8, 8, steps, 2, 0.1, steps, str(tmp_path / "m.pt"), 0,
+              train.Log(str(tmp_path)), ema=d)
+    trained = seen[1:] + [model.w.item()]  # the weights after each step; the last stay in the model
+    avg = seen[0]
+    for k, w in enumerate(trained, 1):
+        avg += (w - avg) * (1 - min(d, (1 + k) / (10 + k)))
+    assert checked[:8] == [trained[-1]] * 8 and checked[8:] == pytest.approx([avg] * 8)  # trained, then average
+    kept = torch.load(tmp_path / "m.pt", weights_only=True)
+    assert kept["state_dict"]["w"].item() == pytest.approx(avg) and avg != pytest.approx(trained[-1])
+    assert torch.load(tmp_path / "m_trained.pt", weights_only=True)["state_dict"]["w"].item() == trained[-1]
+    row = json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[-1])
+    assert row["val_loss"] == pytest.approx((avg - 1) ** 2) and row["val_loss_raw"] == pytest.approx((trained[-1] - 1) ** 2)
+
+
 def test_wilson_interval():
     lo, hi = train.wilson(11, 50)
     assert lo == pytest.approx(0.1275, abs=1e-3) and hi == pytest.approx(0.3524, abs=1e-3)
@@ -404,6 +432,19 @@ def test_init_from_shares_only_the_stages_that_match(finished, tmp_path):
         assert os.stat(out / name).st_ino == os.stat(finished / name).st_ino, name
     assert os.stat(out / "rl.pt").st_ino != os.stat(finished / "rl.pt").st_ino
     assert json.load(open(out / "stages.json"))["rl"]["rl_lr"] == 1e-2
+
+
+def test_an_averaged_world_model_keeps_its_trained_weights_beside_it_linked_and_replaced_with_it(finished, tmp_path):
+    ema, linked = tmp_path / "ema", tmp_path / "linked"
+    train.run(replace(MICRO, out=str(ema), wm_ema=0.5, iterations=1), init_from=str(finished))
+    assert os.stat(ema / "world_model.pt").st_ino != os.stat(finished / "world_model.pt").st_ino  # keyed apart
+    trained = train.read_checkpoint(str(ema / "world_model_trained.pt"), ActionConditionedWorldModel)
+    averaged = train.read_checkpoint(str(ema / "world_model.pt"), ActionConditionedWorldModel)
+    assert any(not torch.equal(trained["state_dict"][k], v) for k, v in averaged["state_dict"].items())
+    train.run(replace(MICRO, out=str(linked), wm_ema=0.5, iterations=1), init_from=str(ema))
+    assert os.stat(linked / "world_model_trained.pt").st_ino == os.stat(ema / "world_model_trained.pt").st_ino
+    train.run(replace(MICRO, out=str(linked), iterations=1), overwrite=True)
+    assert not (linked / "world_model_trained.pt").exists()  # not left to pass for the new run's
 
 
 def test_init_from_several_directories_takes_each_stage_from_the_first_that_matches(finished, tmp_path, capsys):
@@ -532,7 +573,8 @@ BAD_FLAGS = [("--iterations", "-1"), ("--groups", "0"), ("--sft-steps", "0"), ("
              ("--rl-lr", "nan"), ("--demos", "3"), ("--cameras", "front,top"), ("--device", "tpu"),
              ("--reward", "both"), ("--lam-goal", "-1"), ("--wam-width", "30"), ("--critic", "/nonexistent.pt"),
              ("--lam-unc", "-1"), ("--rl-seed", "-1"), ("--adv-scale", "chunk"), ("--objective", "ppo"),
-             ("--adv-sign", "negative"), ("--target-kl", "-1"), ("--stop-cfm-growth", "0.5")]
+             ("--adv-sign", "negative"), ("--target-kl", "-1"), ("--stop-cfm-growth", "0.5"),
+             ("--wm-ema", "1.0")]
 
 
 @pytest.mark.parametrize("flag,value", BAD_FLAGS)
