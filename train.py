@@ -130,7 +130,9 @@ class Config:
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
     wm_ema: float = _f(0.0, "world model: decay of an exponential moving average of its weights, which is then "
-                       "what is validated and kept (0: the trained weights themselves)",
+                       "what is validated and kept, the trained weights' best beside it (not in the paper; 0: the "
+                       "trained weights; at 0.999 the pixels are the default's and the reward ranks worse, "
+                       "docs/results.md)",
                        (lambda v: 0 <= v < 1, "in [0, 1)"))
     wm_unroll: int = _f(1, "world-model calls per training example: each after the first sees the model's own "
                         "prediction of the one before as its frames, as in a rollout (the pushforward trick; "
