@@ -421,7 +421,7 @@ def fit(name: str, model, train_loss, val_loss, n_train: int, n_val: int, steps:
                 if avg:
                     torch._foreach_copy_(params, trained)
             print(f"[{name}] step {step:5d}/{steps}  loss {loss.item():.4f}  val {val:.4f}  best {best:.4f}  "
-                  + "".join(f"(trained weights {v:.4f})  " for v in raw.values()) + _eta(start, step, steps), flush=True)
+                  + (f"(trained weights {raw['val_loss_raw']:.4f})  " if raw else "") + _eta(start, step, steps), flush=True)
             log(name, step=step, loss=loss.item(), val_loss=val, best_val_loss=best, **raw, elapsed_s=time.time() - start)
     if not math.isfinite(best):
         raise FloatingPointError(f"[{name}] no finite validation loss in {steps} steps; nothing was saved")
