@@ -126,6 +126,10 @@ class Config:
     wm_patch: int = _f(WMConfig.patch, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
     wm_width: int = _f(WMConfig.width, "world model width (unet: channels at full resolution)", AT_LEAST_1)
     wm_depth: int = _f(WMConfig.depth, "world model blocks (unet: per resolution)", AT_LEAST_1)
+    wm_change_weight: float = _f(WMConfig.change_weight, "world model loss: extra weight of a pixel per unit of its "
+                                 "change from the current frame (normalised units), so that the few pixels the arm "
+                                 "and the lid move are not outweighed by a static table (not in the paper)",
+                                 AT_LEAST_0)
     wm_steps: int = _f(6000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
     wm_lr: float = _f(3e-4, "world model learning rate", POSITIVE)
@@ -258,7 +262,8 @@ class Config:
     def wm_config(self) -> WMConfig:
         return WMConfig(image_size=self.latent_size, arch=self.wm_arch, patch=self.wm_patch, width=self.wm_width,
                         depth=self.wm_depth, cameras=self.views, generative=self.wm_generative,
-                        sample_steps=max(1, self.wm_sample_steps), change_std=self.wm_change_std)
+                        sample_steps=max(1, self.wm_sample_steps), change_std=self.wm_change_std,
+                        change_weight=self.wm_change_weight)
 
 
 # The world model's defaults before they became the U-Net's. A record (config.json, stages.json) made
@@ -746,8 +751,8 @@ STAGES = {
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_generative", "wm_change_std", "wm_arch",
-                                       "wm_patch", "wm_width", "wm_depth", "wm_steps", "wm_batch", "wm_lr", "wm_ema",
-                                       "wm_unroll", "val_every"),
+                                       "wm_patch", "wm_width", "wm_depth", "wm_change_weight", "wm_steps", "wm_batch",
+                                       "wm_lr", "wm_ema", "wm_unroll", "val_every"),
                     ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
                      "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",

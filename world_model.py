@@ -50,9 +50,6 @@ import torch.nn.functional as F
 
 import unipc
 
-CHANGE_WEIGHT = 10.0  # extra loss weight of a pixel per unit of change (normalised units), see loss
-
-
 @dataclass
 class WMConfig:
     """Every size of the world model; kept as ``model.config`` and in checkpoints."""
@@ -72,11 +69,14 @@ class WMConfig:
     generative: bool = False  # flow matching over the future frames instead of regression (module docstring)
     sample_steps: int = 4  # UniPC steps of a generative model's predict
     change_std: float = 0.0  # generative: 0, a flow over the frames; s > 0, over their change / s (module docstring)
+    change_weight: float = 10.0  # extra loss weight of a pixel per unit of change (normalised units), see loss
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
         if self.sample_steps < 1:
             raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
+        if self.change_weight < 0:
+            raise ValueError(f"change_weight must be >= 0, got {self.change_weight}")
         if self.change_std < 0 or (self.change_std and not self.generative):
             raise ValueError(f"change_std must be 0, or > 0 for a generative model, got {self.change_std}")
         if self.arch not in ("patch", "unet"):
@@ -334,7 +334,7 @@ class ActionConditionedWorldModel(nn.Module):
 
     def loss(self, batch: dict, generator=None) -> torch.Tensor:
         """Squared error of the predicted frames against ``batch["target"] [B, T_w, V, 3, S, S]`` on
-        [0, 255], in normalised units, weighted by 1 + CHANGE_WEIGHT * |target - current frame|;
+        [0, 255], in normalised units, weighted by 1 + change_weight * |target - current frame|;
         ``batch`` also holds ``images``, ``poses_history``, ``poses_future`` as for ``predict``. A
         generative model predicts the clean frames from z_tau = tau x + (1 - tau) eps, tau ~ U(0, 1)
         (the flow-matching loss in x-prediction form, drawn with ``generator``; x the change over
@@ -358,7 +358,7 @@ class ActionConditionedWorldModel(nn.Module):
         # Pixels that change (the arm, the lid) are few; weighting them keeps the model from
         # learning a sharp static table and a vanishing arm.
         change = (target - current).abs().mean(-3, keepdim=True)
-        w = 1.0 + CHANGE_WEIGHT * change
+        w = 1.0 + self.config.change_weight * change
         return (w * (pred - target).pow(2)).mean() / w.mean(), pred
 
     def rollout_loss(self, batches: list, generator=None) -> torch.Tensor:

@@ -574,7 +574,7 @@ BAD_FLAGS = [("--iterations", "-1"), ("--groups", "0"), ("--sft-steps", "0"), ("
              ("--reward", "both"), ("--lam-goal", "-1"), ("--wam-width", "30"), ("--critic", "/nonexistent.pt"),
              ("--lam-unc", "-1"), ("--rl-seed", "-1"), ("--adv-scale", "chunk"), ("--objective", "ppo"),
              ("--adv-sign", "negative"), ("--target-kl", "-1"), ("--stop-cfm-growth", "0.5"),
-             ("--wm-ema", "1.0")]
+             ("--wm-ema", "1.0"), ("--wm-change-weight", "-1")]
 
 
 @pytest.mark.parametrize("flag,value", BAD_FLAGS)

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -94,6 +96,22 @@ def test_rollout_loss_feeds_each_call_the_models_own_detached_prediction():
     assert torch.equal(trained_a_little().rollout_loss(batches[:1]), trained_a_little().loss(batches[0]))
     with pytest.raises(ValueError, match="regression"):
         ActionConditionedWorldModel(WMConfig(image_size=16, arch="patch", patch=8, width=32, depth=1, heads=2, generative=True)).rollout_loss(batches)
+
+
+def test_the_loss_weights_each_pixel_by_its_change_from_the_current_frame():
+    frames, ph, pf = inputs()
+    target = torch.rand(2, 8, 2, 3, 16, 16, generator=torch.Generator().manual_seed(1)) * 255
+    batch = dict(images=frames, poses_history=ph, poses_future=pf, target=target)
+    norm = lambda v: v / 127.5 - 1.0  # noqa: E731
+    for weight in (0.0, 10.0, 30.0):
+        torch.manual_seed(0)
+        model = ActionConditionedWorldModel(replace(TINY, change_weight=weight))
+        pred = norm(model.predict(frames, ph, pf))  # an untrained model: the copy of the current frame
+        w = 1.0 + weight * (norm(target) - norm(frames[:, -1:])).abs().mean(-3, keepdim=True)
+        want = (w * (pred - norm(target)).pow(2)).mean() / w.mean()
+        assert torch.allclose(model.loss(batch), want, atol=1e-5), weight
+    with pytest.raises(ValueError, match="change_weight"):
+        WMConfig(change_weight=-1.0)
 
 
 def test_rotation_6d_is_the_matrix_columns():
