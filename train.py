@@ -128,7 +128,8 @@ class Config:
     wm_depth: int = _f(WMConfig.depth, "world model blocks (unet: per resolution)", AT_LEAST_1)
     wm_change_weight: float = _f(WMConfig.change_weight, "world model loss: extra weight of a pixel per unit of its "
                                  "change from the current frame (normalised units), so that the few pixels the arm "
-                                 "and the lid move are not outweighed by a static table (not in the paper)",
+                                 "and the lid move are not outweighed by a static table (not in the paper; 3 and 30 "
+                                 "measured against 10 in docs/results.md)",
                                  AT_LEAST_0)
     wm_steps: int = _f(6000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)

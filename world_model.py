@@ -50,6 +50,7 @@ import torch.nn.functional as F
 
 import unipc
 
+
 @dataclass
 class WMConfig:
     """Every size of the world model; kept as ``model.config`` and in checkpoints."""
