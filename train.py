@@ -828,7 +828,8 @@ def _beside(stage: str, files) -> list:
 def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -> None:
     """The run directory: a fresh run refuses one holding a run unless ``overwrite``; ``init_from`` (one run
     directory, or several comma-separated) links in, for each stage, the file of the first directory whose
-    record matches this run's settings (rl.pt if <= --iterations, else RL replays)."""
+    record matches this run's settings (rl.pt, with its iterations' records, if <= --iterations, else RL
+    replays)."""
     existing = sorted(f for f in (os.listdir(cfg.out) if os.path.isdir(cfg.out) else ())
                       if f in RUN_FILES or any(_beside(stage, [f]) for stage in STAGES))
     parallel.barrier()  # every process has looked before rank 0 changes anything
@@ -845,14 +846,31 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
             continue
         for d, record in made.items():
             src = os.path.join(d, name)
-            if stage in record and not _differs(record[stage], stage_key(cfg, stage)) and os.path.exists(src) and (
-                    stage != "rl" or read_checkpoint(src, WorldActionModel)["iteration"] <= cfg.iterations):
+            if stage not in record or _differs(record[stage], stage_key(cfg, stage)) or not os.path.exists(src):
+                continue
+            ckpt = read_checkpoint(src, WorldActionModel) if stage == "rl" else {}
+            if ckpt.get("iteration", 0) <= cfg.iterations:
                 for f in [name] + _beside(stage, os.listdir(d)):
                     _link(os.path.join(d, f), os.path.join(cfg.out, f))
+                if stage == "rl":
+                    _carry_rl_rows(d, cfg.out, ckpt["iteration"] + ckpt.get("stopped", False))
                 record_stage(cfg, stage)
                 print(f"   {name} from {d}", flush=True)
                 break
     parallel.barrier()
+
+
+def _carry_rl_rows(src: str, out: str, last: int) -> None:
+    """The RL records of a linked rl.pt's iterations (up to ``last``, a stopped run's row included) into
+    ``out``'s metrics.jsonl, so that a run which continues the checkpoint logs its whole curve."""
+    log = Log(out)
+    for line in open(os.path.join(src, "metrics.jsonl")) if os.path.exists(os.path.join(src, "metrics.jsonl")) else ():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # torn by a kill
+            continue
+        if row.get("stage") == "rl" and row["iteration"] <= last:
+            log(**row)
 
 
 def check_init_from(p: argparse.ArgumentParser, text: str | None) -> None:

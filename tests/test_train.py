@@ -542,6 +542,16 @@ def test_init_from_a_longer_rl_run_replays_its_first_iterations(finished, tmp_pa
     assert rl_rows(out) == rl_rows(finished)[:1]
 
 
+def test_init_from_a_shorter_constant_rl_run_continues_it_and_logs_its_whole_curve(finished, tmp_path):
+    out = tmp_path / "long"
+    train.run(replace(MICRO, out=str(out), iterations=3), init_from=str(finished))
+    assert os.stat(out / "sft.pt").st_ino == os.stat(finished / "sft.pt").st_ino
+    rows = rl_rows(out)
+    assert [r["iteration"] for r in rows] == [1, 2, 3] and rows[:2] == rl_rows(finished)
+    assert torch.load(out / "rl.pt", weights_only=True)["iteration"] == 3
+    assert torch.load(finished / "rl.pt", weights_only=True)["iteration"] == 2  # the source is left as it was
+
+
 def test_a_setting_recorded_before_it_existed_reads_as_its_value_then(finished, tmp_path):
     out = tmp_path / "old"
     shutil.copytree(finished, out)
