@@ -863,14 +863,18 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
 def _carry_rl_rows(src: str, out: str, last: int) -> None:
     """The RL records of a linked rl.pt's iterations (up to ``last``, a stopped run's row included) into
     ``out``'s metrics.jsonl, so that a run which continues the checkpoint logs its whole curve."""
+    path = os.path.join(src, "metrics.jsonl")
+    if not os.path.exists(path):
+        return
     log = Log(out)
-    for line in open(os.path.join(src, "metrics.jsonl")) if os.path.exists(os.path.join(src, "metrics.jsonl")) else ():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:  # torn by a kill
-            continue
-        if row.get("stage") == "rl" and row["iteration"] <= last:
-            log(**row)
+    with open(path) as f:
+        for line in f:
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:  # torn by a kill
+                continue
+            if row.get("stage") == "rl" and row["iteration"] <= last:
+                log(**row)
 
 
 def check_init_from(p: argparse.ArgumentParser, text: str | None) -> None:
