@@ -58,20 +58,6 @@ def save_json(path: str, obj) -> None:
     train.write_json(path, obj)
 
 
-def read_metrics(path: str, stage: str | None = None) -> list:
-    """The records of a ``metrics.jsonl`` (of one ``stage``), skipping lines torn by a kill."""
-    rows, torn = [], 0
-    with open(path) as f:
-        for line in f:
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                torn += int(bool(line.strip()))
-    if torn:
-        print(f"{path}: skipped {torn} torn line(s)", file=sys.stderr)
-    return [r for r in rows if stage is None or r.get("stage") == stage]
-
-
 # ------------------------------------------------------------------------------------ the success classifier
 
 
@@ -289,7 +275,7 @@ def world_model_train_s(run: str) -> float | None:
     None (not known here) if the run linked it, whose stage took only the link's time."""
     trained = train.read_checkpoint(os.path.join(run, "world_model.pt"), ActionConditionedWorldModel).get("train_s")
     if trained is None:
-        rows = read_metrics(os.path.join(run, "metrics.jsonl"))
+        rows = train.read_metrics(os.path.join(run, "metrics.jsonl"))
         if any(r.get("stage") == "world_model" for r in rows):
             trained = sum(r["seconds"] for r in rows if r.get("stage") == "wall" and r["name"] == "world model")
     return trained
@@ -628,7 +614,7 @@ def truth_curve(run: str, path: str | None = None) -> dict:
     wam = train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device)
     train.rl_stage(sub, wam, wm, train.rl_resets(cfg, train_eps, wm, wam.config.control_hz), train.Log(sub.out),
                    resume=True, on_rollout=on_rollout, demo_eps=train_eps)
-    last = {r["iteration"]: r for r in read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
+    last = {r["iteration"]: r for r in train.read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
     out = {"run": run, "curve": [{k: last[i][k] for k in ("iteration", "reward", "r_goal", "motion", "true_success")}
                                  for i in sorted(last)]}
     save_json(path or os.path.join(run, "truth_curve.json"), out)
@@ -657,7 +643,7 @@ def q3(run: str, rewards=("combined", "traj", "goal")) -> dict:
         wam = train.load_model(os.path.join(run, "sft.pt"), WorldActionModel, cfg.device)
         wam = train.rl_stage(sub, wam, wm, train.rl_resets(cfg, train_eps, wm, wam.config.control_hz),
                              train.Log(sub.out), resume=True, on_rollout=on_rollout, demo_eps=train_eps)
-        last = {row["iteration"]: row for row in read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
+        last = {row["iteration"]: row for row in train.read_metrics(os.path.join(sub.out, "metrics.jsonl"), "rl")}
         curves[r] = [last[k] for k in sorted(last)]  # a resumed run may repeat an iteration
         finals[r] = train.evaluate(wam, cfg.task, cfg.eval_episodes, cfg.eval_first_seed, seed=cfg.seed,
                                    unipc_steps=cfg.unipc_steps, shift=cfg.shift)
@@ -789,7 +775,7 @@ def gather(runs: list, out: str) -> dict:
     for run in runs:
         cfg = run_settings(run)
         base = base or cfg
-        curve = read_metrics(os.path.join(run, "metrics.jsonl"), "rl")
+        curve = train.read_metrics(os.path.join(run, "metrics.jsonl"), "rl")
         last = {r["iteration"]: r for r in curve}  # a resumed run may repeat an iteration
         evals = json.load(open(os.path.join(run, "summary.json")))["eval"]
         rows.append({"run": run, "settings": {k: v for k, v in cfg.items() if v != base[k] and k != "out"},

@@ -128,7 +128,7 @@ class Config:
     wm_depth: int = _f(WMConfig.depth, "world model blocks (unet: per resolution)", AT_LEAST_1)
     wm_change_weight: float = _f(WMConfig.change_weight, "world model loss: extra weight of a pixel per unit of its "
                                  "change from the current frame (normalised units), so that the few pixels the arm "
-                                 "and the lid move are not outweighed by a static table (not in the paper; 3 and 30 "
+                                 "and the lid move are not outweighed by a static table (not in the paper; 1, 3 and 30 "
                                  "measured against 10 in docs/results.md)",
                                  AT_LEAST_0)
     wm_steps: int = _f(6000, "world model training steps", AT_LEAST_1)
@@ -352,6 +352,20 @@ class Log:
         with open(self.path, "a+b") as f:
             torn = f.seek(0, os.SEEK_END) > 0 and f.seek(-1, os.SEEK_END) >= 0 and f.read(1) != b"\n"
             f.write((b"\n" if torn else b"") + (json.dumps({"stage": stage, **row}) + "\n").encode())
+
+
+def read_metrics(path: str, stage: str | None = None) -> list:
+    """The records of a ``metrics.jsonl`` (of one ``stage``), skipping lines torn by a kill."""
+    rows, torn = [], 0
+    with open(path) as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                torn += int(bool(line.strip()))
+    if torn:
+        print(f"{path}: skipped {torn} torn line(s)", file=sys.stderr)
+    return [r for r in rows if stage is None or r.get("stage") == stage]
 
 
 def _eta(start: float, done: int, total: int) -> str:
@@ -863,18 +877,10 @@ def prepare(cfg: Config, resume: bool, overwrite: bool, init_from: str | None) -
 def _carry_rl_rows(src: str, out: str, last: int) -> None:
     """The RL records of a linked rl.pt's iterations (up to ``last``, a stopped run's row included) into
     ``out``'s metrics.jsonl, so that a run which continues the checkpoint logs its whole curve."""
-    path = os.path.join(src, "metrics.jsonl")
-    if not os.path.exists(path):
-        return
-    log = Log(out)
-    with open(path) as f:
-        for line in f:
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:  # torn by a kill
-                continue
-            if row.get("stage") == "rl" and row["iteration"] <= last:
-                log(**row)
+    path, log = os.path.join(src, "metrics.jsonl"), Log(out)
+    for row in read_metrics(path, "rl") if os.path.exists(path) else ():
+        if row["iteration"] <= last:
+            log(**row)
 
 
 def check_init_from(p: argparse.ArgumentParser, text: str | None) -> None:

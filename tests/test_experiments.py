@@ -255,16 +255,6 @@ def test_bootstrap_interval_resamples_states():
     assert 1 <= one[0] <= one[1] <= 4
 
 
-def test_a_torn_metrics_line_is_completed_and_skipped(tmp_path, capsys):
-    log = train.Log(str(tmp_path))
-    log("rl", iteration=1)
-    with open(log.path, "a") as f:
-        f.write('{"stage": "rl", "itera')  # killed while appending
-    log("rl", iteration=2)
-    assert [r["iteration"] for r in experiments.read_metrics(log.path, "rl")] == [1, 2]
-    assert "skipped 1 torn line" in capsys.readouterr().err
-
-
 def test_reward_truth_ranks_each_term_against_the_simulator(micro_run):
     res = experiments.reward_truth(micro_run, groups=2, group_size=3, chunks=1)
     for world in ("sim", "learned", "learned_model_goal"):
@@ -354,7 +344,7 @@ def test_q2_writes_three_arms_per_trial(tmp_path):
 
 def test_the_truth_curve_replays_the_run(micro_run):
     res = experiments.truth_curve(micro_run)
-    original = {r["iteration"]: r for r in experiments.read_metrics(os.path.join(micro_run, "metrics.jsonl"), "rl")}
+    original = {r["iteration"]: r for r in train.read_metrics(os.path.join(micro_run, "metrics.jsonl"), "rl")}
     assert [r["iteration"] for r in res["curve"]] == list(range(1, MICRO.iterations + 1))
     assert all(r["reward"] == original[r["iteration"]]["reward"] for r in res["curve"])  # the same updates
     assert all(0 <= r["true_success"] <= 1 for r in res["curve"])
@@ -365,7 +355,7 @@ def test_the_truth_curve_replays_fresh_resets_and_model_goals(micro_run, tmp_pat
     out = str(tmp_path / "resets")
     train.run(replace(MICRO, out=out, resets=3, goal_image="model"), init_from=micro_run)
     res = experiments.truth_curve(out)
-    original = {r["iteration"]: r for r in experiments.read_metrics(os.path.join(out, "metrics.jsonl"), "rl")}
+    original = {r["iteration"]: r for r in train.read_metrics(os.path.join(out, "metrics.jsonl"), "rl")}
     assert [r["reward"] for r in res["curve"]] == [original[r["iteration"]]["reward"] for r in res["curve"]]
 
 

@@ -542,6 +542,16 @@ def test_init_from_a_longer_rl_run_replays_its_first_iterations(finished, tmp_pa
     assert rl_rows(out) == rl_rows(finished)[:1]
 
 
+def test_a_torn_metrics_line_is_completed_and_skipped(tmp_path, capsys):
+    log = train.Log(str(tmp_path))
+    log("rl", iteration=1)
+    with open(log.path, "a") as f:
+        f.write('{"stage": "rl", "itera')  # killed while appending
+    log("rl", iteration=2)
+    assert [r["iteration"] for r in train.read_metrics(log.path, "rl")] == [1, 2]
+    assert "skipped 1 torn line" in capsys.readouterr().err
+
+
 def test_init_from_a_shorter_constant_rl_run_continues_it_and_logs_its_whole_curve(finished, tmp_path):
     out = tmp_path / "long"
     train.run(replace(MICRO, out=str(out), iterations=3), init_from=str(finished))
