@@ -126,6 +126,13 @@ class Config:
     wm_patch: int = _f(WMConfig.patch, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
     wm_width: int = _f(WMConfig.width, "world model width (unet: channels at full resolution)", AT_LEAST_1)
     wm_depth: int = _f(WMConfig.depth, "world model blocks (unet: per resolution)", AT_LEAST_1)
+    wm_history: int = _f(WMConfig.history_frames, "world model: past frames (1 / frame_hz apart) it sees beside the "
+                         "current one, so that it can tell how the arm and the lid were moving (DIAMOND stacks 4 "
+                         "frames in all)", AT_LEAST_0)
+    wm_coords: int = _f(int(WMConfig.coords), "unet world model: 1 adds each pixel's row and column as two input "
+                        "channels (CoordConv, Liu et al. 2018), so that the poses, which reach every pixel alike "
+                        "through the group norms, can say where the arm goes; 0: none (not in the paper)",
+                        (lambda v: v in (0, 1), "0 or 1"))
     wm_change_weight: float = _f(WMConfig.change_weight, "world model loss: extra weight of a pixel per unit of its "
                                  "change from the current frame (normalised units), so that the few pixels the arm "
                                  "and the lid move are not outweighed by a static table (not in the paper; 1, 3 and 30 "
@@ -231,7 +238,7 @@ class Config:
         try:  # the models' own checks (patch, heads), before any work
             cfg.wam_config(), cfg.wm_config()
         except ValueError as err:
-            raise RunError(f"--latent-size, --wam-width, --head-width, --wm-patch or --wm-width: {err}") from None
+            raise RunError(f"--latent-size, --wam-width, --head-width, --wm-patch, --wm-width or --wm-coords: {err}") from None
         for path in cfg.critics:  # refused now, not after SFT and W
             if cfg.world_model == "sim" or not os.path.isfile(path):
                 _bad("critic", cfg.critic, "existing world_model.pt files, and only with a learned world model")
@@ -262,7 +269,8 @@ class Config:
 
     def wm_config(self) -> WMConfig:
         return WMConfig(image_size=self.latent_size, arch=self.wm_arch, patch=self.wm_patch, width=self.wm_width,
-                        depth=self.wm_depth, cameras=self.views, generative=self.wm_generative,
+                        depth=self.wm_depth, history_frames=self.wm_history, coords=bool(self.wm_coords),
+                        cameras=self.views, generative=self.wm_generative,
                         sample_steps=max(1, self.wm_sample_steps), change_std=self.wm_change_std,
                         change_weight=self.wm_change_weight)
 
@@ -766,8 +774,8 @@ STAGES = {
                        "sft_batch", "sft_lr", "val_every"), ("demos",)),
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_generative", "wm_change_std", "wm_arch",
-                                       "wm_patch", "wm_width", "wm_depth", "wm_change_weight", "wm_steps", "wm_batch",
-                                       "wm_lr", "wm_ema", "wm_unroll", "val_every"),
+                                       "wm_patch", "wm_width", "wm_depth", "wm_history", "wm_coords",
+                                       "wm_change_weight", "wm_steps", "wm_batch", "wm_lr", "wm_ema", "wm_unroll", "val_every"),
                     ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
                      "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",

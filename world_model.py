@@ -66,6 +66,7 @@ class WMConfig:
     arch: str = "unet"  # the network: "unet" or "patch" (transformer) (module docstring); train.py's default
     width: int = 32  # unet: channels at full resolution (x2, x4 below); patch: token width
     depth: int = 2  # unet: blocks per resolution; patch: transformer blocks
+    coords: bool = False  # unet: two more input channels, each pixel's row and column on [-1, 1] (CoordConv)
     heads: int = 4
     generative: bool = False  # flow matching over the future frames instead of regression (module docstring)
     sample_steps: int = 4  # UniPC steps of a generative model's predict
@@ -82,6 +83,8 @@ class WMConfig:
             raise ValueError(f"change_std must be 0, or > 0 for a generative model, got {self.change_std}")
         if self.arch not in ("patch", "unet"):
             raise ValueError(f"arch must be 'patch' or 'unet', got {self.arch!r}")
+        if self.coords and self.arch != "unet":
+            raise ValueError("coords are input channels of a unet (a patch transformer has position embeddings)")
         if self.arch == "patch" and self.image_size % self.patch:
             raise ValueError(f"image_size {self.image_size} must be a multiple of patch {self.patch}")
         if self.arch == "unet" and (self.image_size % 4 or self.width % 8):
@@ -191,8 +194,8 @@ class ActionConditionedWorldModel(nn.Module):
             self.view_emb = nn.Parameter(torch.zeros(V, c_cond))
             if cfg.generative:
                 self.time = nn.Sequential(nn.Linear(c_cond, c_cond), nn.SiLU(), nn.Linear(c_cond, c_cond))
-            self.unet = _UNet((1 + cfg.history_frames + cfg.frames * cfg.generative) * 3, cfg.frames * 3, cfg.width,
-                              cfg.depth, c_cond)
+            self.unet = _UNet((1 + cfg.history_frames + cfg.frames * cfg.generative) * 3 + 2 * cfg.coords,
+                              cfg.frames * 3, cfg.width, cfg.depth, c_cond)
             return
         self.n_patch = V * (cfg.image_size // p) ** 2
         self.patch_in = nn.Linear((1 + cfg.history_frames) * 3 * p * p, cfg.width)
@@ -293,7 +296,11 @@ class ActionConditionedWorldModel(nn.Module):
             if cfg.generative:
                 c = c + self.time(_time_embedding(tau, c.shape[-1]))[:, None]
             frames = torch.cat([x] + ([z_in] if cfg.generative else []), 1)  # [B, T, V, 3, S, S]
-            out = self.unet(frames.transpose(1, 2).reshape(B * V, -1, S, S), c.reshape(B * V, -1))
+            h = frames.transpose(1, 2).reshape(B * V, -1, S, S)
+            if cfg.coords:  # where a pixel is, which a convolution alone sees only through the padding
+                grid = torch.linspace(-1.0, 1.0, S, device=h.device)
+                h = torch.cat([h, torch.stack(torch.meshgrid(grid, grid, indexing="ij")).expand(B * V, -1, -1, -1)], 1)
+            out = self.unet(h, c.reshape(B * V, -1))
             out = out.reshape(B, V, cfg.frames, C, S, S).transpose(1, 2)
         else:
             def tokens(frames):  # [B, T, V, C, S, S] -> one token per (view, patch) through time

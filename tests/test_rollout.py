@@ -299,6 +299,8 @@ def test_chunks_index_frames_actions_and_poses():
     wm = WMConfig(image_size=16)
     w = data.wm_batch(idx, wm)
     assert w["images"][:, :, 0, 0, 0, 0].tolist() == [[0, 0], [9, 10], [0, 0], [7, 8]]
+    longer = data.wm_batch(idx, WMConfig(image_size=16, history_frames=3))["images"]  # the start holds before t = 0
+    assert longer[:, :, 0, 0, 0, 0].tolist() == [[0, 0, 0, 0], [7, 8, 9, 10], [0, 0, 0, 0], [5, 6, 7, 8]]
     assert w["target"][:, :, 0, 0, 0, 0].tolist()[1] == [11, 12, 12, 12, 12, 12, 12, 12]
     stream = rollout.episode_poses(eps[0], 10, 20)
     assert stream.shape == (25, 7)

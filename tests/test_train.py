@@ -447,6 +447,16 @@ def test_an_averaged_world_model_keeps_its_trained_weights_beside_it_linked_and_
     assert not (linked / "world_model_trained.pt").exists()  # not left to pass for the new run's
 
 
+def test_a_world_model_with_a_longer_history_is_keyed_apart_and_carries_rl(finished, tmp_path):
+    out = tmp_path / "h2"
+    train.run(replace(MICRO, out=str(out), wm_history=2, iterations=1), init_from=str(finished))
+    assert os.stat(out / "world_model.pt").st_ino != os.stat(finished / "world_model.pt").st_ino
+    assert os.stat(out / "sft.pt").st_ino == os.stat(finished / "sft.pt").st_ino
+    wm = train.read_checkpoint(str(out / "world_model.pt"), ActionConditionedWorldModel)
+    assert wm["config"]["history_frames"] == 2
+    assert train.read_checkpoint(str(out / "rl.pt"), WorldActionModel)["iteration"] == 1
+
+
 def test_init_from_several_directories_takes_each_stage_from_the_first_that_matches(finished, tmp_path, capsys):
     other, copy, out = tmp_path / "wm1", tmp_path / "copy", tmp_path / "both"
     train.run(replace(MICRO, out=str(other), wm_seed=1, iterations=1), init_from=str(finished))

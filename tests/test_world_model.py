@@ -50,6 +50,38 @@ def test_history_frames_and_poses_are_used():
     assert model.predict(big, ph, pf).shape == base.shape
 
 
+def test_a_longer_history_sees_its_oldest_frame_and_next_frames_keeps_the_latest():
+    torch.manual_seed(0)
+    model = ActionConditionedWorldModel(replace(UNET, history_frames=3))
+    with torch.no_grad():
+        model.unet.out[-1].weight.normal_(0, 0.05)  # leave the copy-the-last-frame start
+    g = torch.Generator().manual_seed(1)
+    frames = torch.rand(2, 4, 2, 3, 16, 16, generator=g) * 255
+    _, ph, pf = inputs()
+    oldest = frames.clone()
+    oldest[:, 0] = 255 - oldest[:, 0]
+    assert (model.predict(oldest, ph, pf) - model.predict(frames, ph, pf)).abs().max() > 1e-3
+    with pytest.raises(ValueError, match=r"images must be frames \[B, 4, 2, 3, H, W\]"):
+        model.predict(frames[:, 1:], ph, pf)
+    video = torch.rand(2, 8, 2, 3, 16, 16, generator=g) * 255
+    assert torch.equal(model.next_frames(frames, video), video[:, -4:])
+    assert torch.equal(model.next_frames(frames, video[:, :1]), torch.cat([frames[:, -3:], video[:, :1]], 1))
+
+
+def test_coords_give_the_unet_each_pixels_row_and_column():
+    model = ActionConditionedWorldModel(replace(UNET, coords=True))
+    seen = []
+    model.unet.stem.register_forward_hook(lambda module, args, out: seen.append(args[0]))
+    frames, ph, pf = inputs()
+    assert torch.allclose(model.predict(frames, ph, pf), frames[:, -1:].expand(-1, 8, -1, -1, -1, -1), atol=1e-4)
+    x = seen[0]  # [B * V, 2 frames x 3 channels + 2, S, S]
+    assert x.shape == (4, 8, 16, 16)
+    line = torch.linspace(-1, 1, 16)
+    assert torch.equal(x[:, 6], line[:, None].expand(4, 16, 16)) and torch.equal(x[:, 7], line.expand(4, 16, 16))
+    with pytest.raises(ValueError, match="coords are input channels of a unet"):
+        replace(TINY, coords=True)
+
+
 def test_freeze():
     model = trained_a_little().freeze()
     assert not model.training and not any(p.requires_grad for p in model.parameters())
