@@ -128,10 +128,11 @@ class Config:
     wm_depth: int = _f(WMConfig.depth, "world model blocks (unet: per resolution)", AT_LEAST_1)
     wm_history: int = _f(WMConfig.history_frames, "world model: past frames (1 / frame_hz apart) it sees beside the "
                          "current one, so that it can tell how the arm and the lid were moving (DIAMOND stacks 4 "
-                         "frames in all)", AT_LEAST_0)
+                         "frames in all; 3 measured against 1 in docs/results.md)", AT_LEAST_0)
     wm_coords: int = _f(int(WMConfig.coords), "unet world model: 1 adds each pixel's row and column as two input "
                         "channels (CoordConv, Liu et al. 2018), so that the poses, which reach every pixel alike "
-                        "through the group norms, can say where the arm goes; 0: none (not in the paper)",
+                        "through the group norms, can say where the arm goes; 0: none (not in the paper; measured "
+                        "in docs/results.md)",
                         (lambda v: v in (0, 1), "0 or 1"))
     wm_change_weight: float = _f(WMConfig.change_weight, "world model loss: extra weight of a pixel per unit of its "
                                  "change from the current frame (normalised units), so that the few pixels the arm "

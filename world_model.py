@@ -32,7 +32,8 @@ Two networks (``WMConfig.arch``):
   (and in the noisy future), and one per pose (history, then future), in a pre-norm transformer;
   each patch token reads out its patch in all T_w future frames.
 - ``unet``: a convolutional U-Net per view (DIAMOND's design for pixel-space world models): the
-  history, current (and noisy future) frames stacked on the channel axis, three resolutions with
+  history, current (and noisy future) frames stacked on the channel axis (with ``coords`` also
+  each pixel's row and column, so that a convolution knows where it is), three resolutions with
   skips, and the poses (and tau) as one vector that scales and shifts every block's group norm
   (adaptive group norm). Convolutions see every pixel where the transformer sees patches.
 
