@@ -239,7 +239,8 @@ class Config:
         try:  # the models' own checks (patch, heads), before any work
             cfg.wam_config(), cfg.wm_config()
         except ValueError as err:
-            raise RunError(f"--latent-size, --wam-width, --head-width, --wm-patch, --wm-width or --wm-coords: {err}") from None
+            raise RunError(f"--latent-size, --wam-width, --head-width, --wm-patch, --wm-width or --wm-coords: "
+                           f"{err}") from None
         for path in cfg.critics:  # refused now, not after SFT and W
             if cfg.world_model == "sim" or not os.path.isfile(path):
                 _bad("critic", cfg.critic, "existing world_model.pt files, and only with a learned world model")
@@ -776,7 +777,8 @@ STAGES = {
     "policy": ("policy.npz", ("policy_episodes", "unipc_steps", "shift"), ("sft",)),
     "world_model": ("world_model.pt", ("wm_seed", "latent_size", "wm_generative", "wm_change_std", "wm_arch",
                                        "wm_patch", "wm_width", "wm_depth", "wm_history", "wm_coords",
-                                       "wm_change_weight", "wm_steps", "wm_batch", "wm_lr", "wm_ema", "wm_unroll", "val_every"),
+                                       "wm_change_weight", "wm_steps", "wm_batch", "wm_lr", "wm_ema", "wm_unroll",
+                                       "val_every"),
                     ("demos", "play", "policy")),
     "rl": ("rl.pt", ("world_model", "rl_seed", "resets", "goal_image", "groups", "group_size", "chunks", "gamma",
                      "adv_scale", "adv_sign", "objective", "probes", "clip_eps", "epochs", "minibatch", "rl_lr",
