@@ -197,6 +197,9 @@ class ActionConditionedWorldModel(nn.Module):
                 self.time = nn.Sequential(nn.Linear(c_cond, c_cond), nn.SiLU(), nn.Linear(c_cond, c_cond))
             self.unet = _UNet((1 + cfg.history_frames + cfg.frames * cfg.generative) * 3 + 2 * cfg.coords,
                               cfg.frames * 3, cfg.width, cfg.depth, c_cond)
+            if cfg.coords:  # where a pixel is, which a convolution alone sees only through the padding
+                grid = torch.linspace(-1.0, 1.0, cfg.image_size)
+                self.register_buffer("grid", torch.stack(torch.meshgrid(grid, grid, indexing="ij")), persistent=False)
             return
         self.n_patch = V * (cfg.image_size // p) ** 2
         self.patch_in = nn.Linear((1 + cfg.history_frames) * 3 * p * p, cfg.width)
@@ -298,9 +301,8 @@ class ActionConditionedWorldModel(nn.Module):
                 c = c + self.time(_time_embedding(tau, c.shape[-1]))[:, None]
             frames = torch.cat([x] + ([z_in] if cfg.generative else []), 1)  # [B, T, V, 3, S, S]
             h = frames.transpose(1, 2).reshape(B * V, -1, S, S)
-            if cfg.coords:  # where a pixel is, which a convolution alone sees only through the padding
-                grid = torch.linspace(-1.0, 1.0, S, device=h.device)
-                h = torch.cat([h, torch.stack(torch.meshgrid(grid, grid, indexing="ij")).expand(B * V, -1, -1, -1)], 1)
+            if cfg.coords:
+                h = torch.cat([h, self.grid.expand(B * V, -1, -1, -1)], 1)
             out = self.unet(h, c.reshape(B * V, -1))
             out = out.reshape(B, V, cfg.frames, C, S, S).transpose(1, 2)
         else:
