@@ -124,20 +124,21 @@ class Config:
     wm_arch: str = _f(WMConfig.arch, "world model network: unet (convolutional) or patch (a transformer over patches, "
                       "blurred where pixels change, docs/results.md)", one_of("patch", "unet"))
     wm_patch: int = _f(WMConfig.patch, "world model patch (pixels; --wm-arch patch)", AT_LEAST_1)
-    wm_width: int = _f(WMConfig.width, "world model width (unet: channels at full resolution)", AT_LEAST_1)
+    wm_width: int = _f(WMConfig.width, "world model width (unet: channels at full resolution; 32 and 48 measured "
+                       "against 40 in docs/results.md)", AT_LEAST_1)
     wm_depth: int = _f(WMConfig.depth, "world model blocks (unet: per resolution)", AT_LEAST_1)
     wm_history: int = _f(WMConfig.history_frames, "world model: past frames (1 / frame_hz apart) it sees beside the "
                          "current one, so that it can tell how the arm and the lid were moving (DIAMOND stacks 4 "
                          "frames in all; 3 measured against 1 in docs/results.md)", AT_LEAST_0)
-    wm_coords: int = _f(int(WMConfig.coords), "unet world model: 1 adds each pixel's row and column as two input "
-                        "channels (CoordConv, Liu et al. 2018), so that the poses, which reach every pixel alike "
-                        "through the group norms, can say where the arm goes; 0: none (not in the paper; measured "
+    wm_coords: int = _f(1, "unet world model: 1 adds each pixel's row and column as two input channels (CoordConv, "
+                        "Liu et al. 2018), so that the poses, which reach every pixel alike through the group norms, "
+                        "can say where the arm goes; 0: none, as --wm-arch patch needs (not in the paper; measured "
                         "in docs/results.md)",
                         (lambda v: v in (0, 1), "0 or 1"))
     wm_change_weight: float = _f(WMConfig.change_weight, "world model loss: extra weight of a pixel per unit of its "
                                  "change from the current frame (normalised units), so that the few pixels the arm "
-                                 "and the lid move are not outweighed by a static table (not in the paper; 1, 3 and 30 "
-                                 "measured against 10 in docs/results.md)",
+                                 "and the lid move are not outweighed by a static table (not in the paper; 1, 10 and 30 "
+                                 "measured against 3 in docs/results.md)",
                                  AT_LEAST_0)
     wm_steps: int = _f(6000, "world model training steps", AT_LEAST_1)
     wm_batch: int = _f(32, "world model batch size", AT_LEAST_1)
@@ -228,6 +229,9 @@ class Config:
             _bad("goal_image", "model", "frame with --world-model sim (no learned model to imagine the goal)")
         if cfg.wm_unroll > 1 and cfg.wm_sample_steps:
             _bad("wm_unroll", cfg.wm_unroll, "1 with --wm-sample-steps > 0 (a generative model is not unrolled)")
+        if cfg.wm_coords and cfg.wm_arch == "patch":
+            _bad("wm_coords", cfg.wm_coords, "0 with --wm-arch patch (the coordinates are input channels of the U-Net; "
+                 "the transformer has position embeddings)")
         if cfg.wm_change_std and not cfg.wm_sample_steps:
             _bad("wm_change_std", cfg.wm_change_std, "0 without --wm-sample-steps (it sets a generative model's flow)")
         for name, plain in (("wm_noise", "member"), ("wm_samples", 1)):
@@ -277,9 +281,11 @@ class Config:
                         change_weight=self.wm_change_weight)
 
 
-# The world model's defaults before they became the U-Net's. A record (config.json, stages.json) made
-# before a field existed holds that field's value of the time: its default then, today's but for these.
-FORMER_DEFAULTS = dict(wm_arch="patch", wm_width=128, wm_depth=4, wm_steps=5000, play_episodes=160, policy_episodes=0)
+# A record (config.json, stages.json) made before a field existed holds that field's value of the
+# time: its default then, today's but for these. The first six: the world model before the U-Net;
+# the last two: before the coordinates (and c = 3) joined the U-Net, which was 32 channels wide then.
+FORMER_DEFAULTS = dict(wm_arch="patch", wm_width=128, wm_depth=4, wm_steps=5000, play_episodes=160, policy_episodes=0,
+                       wm_coords=0, wm_change_weight=10.0)
 
 
 def recorded(record: dict) -> dict:

@@ -65,14 +65,14 @@ class WMConfig:
     history_frames: int = 1  # past frames (1/frame_hz apart) besides the current one
     history_poses: int = 4  # past poses (1/pose_hz apart), the last one the current pose
     arch: str = "unet"  # the network: "unet" or "patch" (transformer) (module docstring); train.py's default
-    width: int = 32  # unet: channels at full resolution (x2, x4 below); patch: token width
+    width: int = 40  # unet: channels at full resolution (x2, x4 below); patch: token width
     depth: int = 2  # unet: blocks per resolution; patch: transformer blocks
-    coords: bool = False  # unet: two more input channels, each pixel's row and column on [-1, 1] (CoordConv)
+    coords: bool = False  # unet: two more input channels, each pixel's row and column on [-1, 1] (CoordConv; on in train.py)
     heads: int = 4
     generative: bool = False  # flow matching over the future frames instead of regression (module docstring)
     sample_steps: int = 4  # UniPC steps of a generative model's predict
     change_std: float = 0.0  # generative: 0, a flow over the frames; s > 0, over their change / s (module docstring)
-    change_weight: float = 10.0  # extra loss weight of a pixel per unit of change (normalised units), see loss
+    change_weight: float = 3.0  # extra loss weight of a pixel per unit of change (normalised units), see loss
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)

@@ -16,7 +16,7 @@ from world_model import ActionConditionedWorldModel
 
 MICRO = replace(train.Config(), demos=5, play_episodes=5, policy_episodes=0, latent_size=16, wam_width=32, wam_depth=1,
                 head_width=32, head_depth=1, sft_steps=2, sft_batch=4, val_every=2, wm_arch="patch", wm_width=32,
-                wm_depth=1, wm_steps=2, wm_batch=4, iterations=2, groups=2, group_size=2, chunks=2, epochs=2,
+                wm_coords=0, wm_depth=1, wm_steps=2, wm_batch=4, iterations=2, groups=2, group_size=2, chunks=2, epochs=2,
                 minibatch=3, unipc_steps=2, eval_episodes=1, rl_lr=1e-3, snapshot_every=1)
 
 
@@ -615,6 +615,15 @@ def test_every_flag_is_checked_before_any_work(tmp_path, capsys, flag, value):
     err = capsys.readouterr().err
     assert f"{flag} must be" in err or (flag == "--wam-width" and "--wam-width" in err and "multiple" in err), err
     assert not out.exists()
+
+
+def test_the_default_coordinates_ask_the_patch_transformer_for_an_explicit_0(tmp_path, capsys):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit):
+        train.main(["--tiny", "--out", str(out), "--wm-arch", "patch"])
+    assert "--wm-coords must be 0 with --wm-arch patch" in capsys.readouterr().err and not out.exists()
+    assert not train.config_from(train.config_parser("t", "").parse_args(["--wm-arch", "patch", "--wm-coords", "0"]))\
+        .wm_config().coords
 
 
 def test_eval_flags_are_checked(finished, capsys):
