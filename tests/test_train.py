@@ -685,8 +685,8 @@ def test_the_sft_policy_executions_join_the_world_model_data(tmp_path):
 
 
 def test_a_generative_world_model_is_reused_at_other_sampling_steps_and_so_are_older_records(tmp_path):
-    first, one = tmp_path / "k2", tmp_path / "k1"
-    cfg = replace(MICRO, out=str(first), wm_sample_steps=2, wm_patch=4, iterations=1)
+    first, one = tmp_path / "k2", tmp_path / "k1"  # a step size at which two steps make the noise matter
+    cfg = replace(MICRO, out=str(first), wm_sample_steps=2, wm_patch=4, iterations=1, wm_lr=0.05)
     train.run(cfg)
     made, inode = json.load(open(first / "stages.json")), os.stat(first / "world_model.pt").st_ino
     for stage in ("world_model", "rl"):  # as a run recorded them when the steps were the world model's own
