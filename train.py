@@ -5,7 +5,8 @@ Closed-loop post-training (Alg. 1: rollouts, `eq:suffix-return`, `eq:group-advan
 action head with `eq:clipped_fpo`), and the evaluation protocol (success, time, control steps).
 
     python train.py --tiny                  # the smoke run on a CPU
-    python train.py [--task laptop]         # the full run with the paper's RL defaults
+    python train.py [--task laptop]         # the full run (RL's update: FPO++, linear schedule, anchor)
+    python train.py --objective fpo --rl-lr-schedule constant --lam-demo 0 --iterations 32   # the paper's update
     python train.py eval --checkpoint CKPT --eval-episodes 50
     torchrun --standalone --nproc_per_node=K train.py ...   # K processes (parallel.py)
 
@@ -151,11 +152,14 @@ class Config:
     wm_unroll: int = _f(1, "world-model calls per training example: each after the first sees the model's own "
                         "prediction of the one before as its frames, as in a rollout (the pushforward trick; "
                         "regression only; not in the paper; 1: every call sees recorded frames)", AT_LEAST_1)
-    # RL (Alg. 1): the paper's values, except where a help says why not (measured with the simulator as W)
+    # RL (Alg. 1): the paper's values, except where a help says why not (measured with the simulator as W).
+    # The update is not the paper's: its FPO at a constant rate learns and then loses it even with a
+    # perfect world model (Q2 over three training seeds), where FPO++, the linear schedule and the
+    # demonstration anchor over 64 iterations hold the gain.
     rl_seed: int = _f(0, "RL's own seed (reset draws, rollout and FPO noise) beside --seed: runs that differ only "
                       "in it repeat RL from the same SFT model and world model (0: RL seeded by --seed alone)", AT_LEAST_0)
-    iterations: int = _f(32, "RL iterations (rollout + update; 16 at lr 3e-5 stop short, 64 with the linear schedule "
-                         "lose what 32 gain, docs/results.md)", AT_LEAST_1)
+    iterations: int = _f(64, "RL iterations (rollout + update; with the linear schedule the last ones take small "
+                         "steps; without --lam-demo, 64 lose what 32 gain, docs/results.md)", AT_LEAST_1)
     resets: int = _f(0, "D_reset: 0 for the training demonstrations' first frames, N for N simulator states (with "
                      "the expert's final frame as goal; 256 lose to 0 with the simulator as W, docs/results.md)",
                      AT_LEAST_0)
@@ -171,18 +175,21 @@ class Config:
     adv_sign: str = _f("both", "advantages FPO follows: both (the paper's) or positive (negative ones set to 0, not in "
                        "the paper: the update pulls toward the better members and never pushes away from the worse)",
                        one_of("both", "positive"))
-    objective: str = _f("fpo", "the update's objective: fpo (the paper's: one ratio per chunk, clipped) or fpo++ (one "
-                        "ratio per probe, clipped where A > 0 and SPO's pull-back where A < 0; not in the paper); "
-                        "FPO++'s two changes apart: probes (one ratio per probe, clipped) or spo (one ratio per chunk, "
-                        "SPO's pull-back where A < 0)", one_of(*OBJECTIVES))
+    objective: str = _f("fpo++", "the update's objective: fpo (the paper's: one ratio per chunk, clipped) or fpo++ (one "
+                        "ratio per probe, clipped where A > 0 and SPO's pull-back where A < 0; not in the paper: with "
+                        "the linear schedule and --lam-demo 0.5 over 64 iterations it gains 19.8 points on the paper's "
+                        "update (fpo, a constant rate, no anchor, 32 iterations) with the simulator as W, Q2 in "
+                        "docs/results.md); FPO++'s two changes apart: probes (one ratio per "
+                        "probe, clipped) or spo (one ratio per chunk, SPO's pull-back where A < 0)", one_of(*OBJECTIVES))
     probes: int = _f(4, "Q: FPO time-noise probes per chunk", AT_LEAST_1)
     clip_eps: float = _f(0.2, "FPO clip epsilon", (lambda v: 0 < v < 1, "in (0, 1)"))
     epochs: int = _f(2, "E: passes over the stored chunks per iteration", AT_LEAST_1)
     minibatch: int = _f(64, "chunks per FPO minibatch", AT_LEAST_1)
     rl_lr: float = _f(3e-5, "action-head learning rate (AdamW; at 1e-5 the policy hardly moves)", POSITIVE)
-    rl_lr_schedule: str = _f("constant", "the RL learning rate over the iterations: constant (the paper names no "
+    rl_lr_schedule: str = _f("linear", "the RL learning rate over the iterations: constant (the paper names no "
                              "schedule) or linear: --rl-lr at iteration 1, decaying to 0 at --iterations (cleanrl's "
-                             "anneal_lr; not in the paper)", one_of("constant", "linear"))
+                             "anneal_lr; not in the paper; with fpo++ and the anchor it holds what the first iterations "
+                             "gain, docs/results.md)", one_of("constant", "linear"))
     max_grad_norm: float = _f(5.0, "gradient-norm clip", POSITIVE)
     max_log_ratio: float = _f(5.0, "straight-through clamp of the FPO log-ratio", POSITIVE)
     stop_cfm_growth: float = _f(0.0, "end RL before the first iteration whose loss_old (the action head's CFM loss on "
@@ -191,9 +198,10 @@ class Config:
                                 (lambda v: v == 0 or v > 1, "0 or > 1"))
     target_kl: float = _f(0.0, "stop an iteration's FPO minibatch steps at the first whose approx KL to the rollout "
                           "policy exceeds this (cleanrl's target_kl; not in the paper; 0: never)", NON_NEGATIVE)
-    lam_demo: float = _f(0.0, "weight of the action head's CFM loss on a minibatch of training demonstrations, added to "
+    lam_demo: float = _f(0.5, "weight of the action head's CFM loss on a minibatch of training demonstrations, added to "
                          "every FPO step: it holds the policy near the data the world model was trained on (PPO-ptx's "
-                         "pretraining term; not in the paper; 0: none)", NON_NEGATIVE)
+                         "pretraining term; not in the paper; 0.5 measured against 1, docs/results.md; 0: none)",
+                         NON_NEGATIVE)
     world_model: str = _f("learned", "the world model of RL: learned (the paper's), or sim: the simulator itself as "
                           "a perfect world model (an oracle)", one_of("learned", "sim"))
     critic: str = _f("", "other world_model.pt files, comma-separated (e.g. other --wm-seed's): each chunk's reward "
@@ -283,9 +291,10 @@ class Config:
 
 # A record (config.json, stages.json) made before a field existed holds that field's value of the
 # time: its default then, today's but for these. The first six: the world model before the U-Net;
-# the last two: before the coordinates (and c = 3) joined the U-Net, which was 32 channels wide then.
+# the next two: before the coordinates (and c = 3) joined the U-Net, which was 32 channels wide then;
+# the last three: the paper's update, the default before FPO++, the schedule and the anchor.
 FORMER_DEFAULTS = dict(wm_arch="patch", wm_width=128, wm_depth=4, wm_steps=5000, play_episodes=160, policy_episodes=0,
-                       wm_coords=0, wm_change_weight=10.0)
+                       wm_coords=0, wm_change_weight=10.0, objective="fpo", rl_lr_schedule="constant", lam_demo=0.0)
 
 
 def recorded(record: dict) -> dict:
