@@ -179,8 +179,8 @@ class Config:
                         "ratio per probe, clipped where A > 0 and SPO's pull-back where A < 0; not in the paper: with "
                         "the linear schedule and --lam-demo 0.5 over 64 iterations it gains 19.8 points on the paper's "
                         "update (fpo, a constant rate, no anchor, 32 iterations) with the simulator as W, Q2 in "
-                        "docs/results.md); FPO++'s two changes apart: probes (one ratio per "
-                        "probe, clipped) or spo (one ratio per chunk, SPO's pull-back where A < 0)", one_of(*OBJECTIVES))
+                        "docs/results.md); FPO++'s two changes apart: probes (one ratio per probe, clipped) or spo "
+                        "(one ratio per chunk, SPO's pull-back where A < 0)", one_of(*OBJECTIVES))
     probes: int = _f(4, "Q: FPO time-noise probes per chunk", AT_LEAST_1)
     clip_eps: float = _f(0.2, "FPO clip epsilon", (lambda v: 0 < v < 1, "in (0, 1)"))
     epochs: int = _f(2, "E: passes over the stored chunks per iteration", AT_LEAST_1)
@@ -289,12 +289,15 @@ class Config:
                         change_weight=self.wm_change_weight)
 
 
+# The paper's update: FPO at a constant rate without the anchor (with --iterations 32, the default then).
+PAPER_UPDATE = dict(objective="fpo", rl_lr_schedule="constant", lam_demo=0.0)
+
 # A record (config.json, stages.json) made before a field existed holds that field's value of the
 # time: its default then, today's but for these. The first six: the world model before the U-Net;
 # the next two: before the coordinates (and c = 3) joined the U-Net, which was 32 channels wide then;
 # the last three: the paper's update, the default before FPO++, the schedule and the anchor.
 FORMER_DEFAULTS = dict(wm_arch="patch", wm_width=128, wm_depth=4, wm_steps=5000, play_episodes=160, policy_episodes=0,
-                       wm_coords=0, wm_change_weight=10.0, objective="fpo", rl_lr_schedule="constant", lam_demo=0.0)
+                       wm_coords=0, wm_change_weight=10.0, **PAPER_UPDATE)
 
 
 def recorded(record: dict) -> dict:

@@ -14,11 +14,12 @@ import ur5
 from wam import WorldActionModel
 from world_model import ActionConditionedWorldModel
 
-# The paper's update (FPO, a constant rate, no anchor), so that the tests below set its variants against it.
-MICRO = replace(train.Config(), objective="fpo", rl_lr_schedule="constant", lam_demo=0.0, demos=5, play_episodes=5,
-                policy_episodes=0, latent_size=16, wam_width=32, wam_depth=1, head_width=32, head_depth=1, sft_steps=2,
-                sft_batch=4, val_every=2, wm_arch="patch", wm_width=32, wm_coords=0, wm_depth=1, wm_steps=2, wm_batch=4,
-                iterations=2, groups=2, group_size=2, chunks=2, epochs=2, minibatch=3, unipc_steps=2, eval_episodes=1, rl_lr=1e-3, snapshot_every=1)
+# With the paper's update, so that the tests below set its variants against it.
+MICRO = replace(train.Config(), **train.PAPER_UPDATE, demos=5, play_episodes=5, policy_episodes=0, latent_size=16,
+                wam_width=32, wam_depth=1, head_width=32, head_depth=1, sft_steps=2, sft_batch=4, val_every=2,
+                wm_arch="patch", wm_width=32, wm_coords=0, wm_depth=1, wm_steps=2, wm_batch=4, iterations=2, groups=2,
+                group_size=2, chunks=2, epochs=2, minibatch=3, unipc_steps=2, eval_episodes=1, rl_lr=1e-3,
+                snapshot_every=1)
 
 
 def fake_episode(T=12, seed=0, V=len(MICRO.views)):
